@@ -1,0 +1,104 @@
+"""Spectral point descriptors: heat and wave kernel signatures and their landmark variants.
+
+All take ``evals`` ``[..., k]`` and ``evecs`` ``[..., n, k]`` (any leading batch dimensions) and
+return ``[..., n, d]``. Zero eigenvalues (constant modes) are skipped where they would make a
+logarithm or a scale undefined.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["hks", "wks", "landmark_hks", "landmark_wks", "hks_times", "wks_energies"]
+
+
+def _positive(evals: torch.Tensor) -> torch.Tensor:
+    # Eigenvalues that are zero up to the solver's accuracy.
+    return evals > 1e-8 * evals.abs().amax(-1, keepdim=True)
+
+
+def hks_times(evals: torch.Tensor, n_times: int) -> torch.Tensor:
+    """Log-spaced times ``[..., n_times]`` from ``4 ln 10 / λ_max`` to ``4 ln 10 / λ_1`` (Sun et al. 2009)."""
+    pos = _positive(evals)
+    lam_min = torch.where(pos, evals, torch.full_like(evals, float("inf"))).amin(-1)
+    lam_max = evals.amax(-1)
+    c = 4 * math.log(10)
+    u = torch.linspace(0, 1, n_times, dtype=evals.dtype, device=evals.device)
+    lo, hi = torch.log(c / lam_max), torch.log(c / lam_min)
+    return torch.exp(lo[..., None] + (hi - lo)[..., None] * u)
+
+
+def hks(evals: torch.Tensor, evecs: torch.Tensor, n_times: int = 16, times: torch.Tensor | None = None, scaled: bool = True) -> torch.Tensor:
+    """Heat kernel signature ``Σ_i exp(−λ_i t) φ_i(x)²`` → ``[..., n, n_times]``.
+
+    Args:
+        times: ``[..., T]`` times (units area); default :func:`hks_times`.
+        scaled: divide by the heat trace ``Σ_i exp(−λ_i t)`` (scale-invariant values).
+    """
+    if times is None:
+        times = hks_times(evals, n_times)
+    coefs = torch.exp(-evals[..., None, :] * times[..., :, None])  # [..., T, k]
+    out = (evecs**2) @ coefs.transpose(-1, -2)  # [..., n, T]
+    if scaled:
+        out = out / coefs.sum(-1)[..., None, :]
+    return out
+
+
+def wks_energies(evals: torch.Tensor, n_energies: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log-energies ``[..., E]`` and bandwidth σ ``[...]`` of the WKS (Aubry et al. 2011)."""
+    pos = _positive(evals)
+    log_e = torch.log(torch.where(pos, evals, torch.ones_like(evals)))
+    e_min = torch.where(pos, log_e, torch.full_like(log_e, float("inf"))).amin(-1)
+    e_max = log_e.amax(-1)
+    sigma = 7.0 * (e_max - e_min) / n_energies
+    u = torch.linspace(0, 1, n_energies, dtype=evals.dtype, device=evals.device)
+    lo, hi = e_min + 2 * sigma, e_max - 2 * sigma
+    return lo[..., None] + (hi - lo)[..., None] * u, sigma
+
+
+def _wks_filters(evals: torch.Tensor, n_energies: int) -> torch.Tensor:
+    energies, sigma = wks_energies(evals, n_energies)
+    pos = _positive(evals)
+    log_e = torch.log(torch.where(pos, evals, torch.ones_like(evals)))
+    g = torch.exp(-((energies[..., :, None] - log_e[..., None, :]) ** 2) / (2 * sigma[..., None, None] ** 2))
+    return g * pos[..., None, :]  # [..., E, k]
+
+
+def wks(evals: torch.Tensor, evecs: torch.Tensor, n_energies: int = 100, scaled: bool = True) -> torch.Tensor:
+    """Wave kernel signature → ``[..., n, n_energies]``.
+
+    ``WKS(x, e) = Σ_i φ_i(x)² g_e(λ_i)`` with ``g_e(λ) = exp(−(e − log λ)² / 2σ²)``, energies
+    log-spaced over the spectrum and ``σ = 7 δ`` (δ the energy step), normalised by ``Σ_i g_e(λ_i)``.
+    """
+    g = _wks_filters(evals, n_energies)
+    out = (evecs**2) @ g.transpose(-1, -2)
+    if scaled:
+        out = out / g.sum(-1).clamp_min(torch.finfo(g.dtype).tiny)[..., None, :]
+    return out
+
+
+def _landmark(evecs: torch.Tensor, coefs: torch.Tensor, landmarks: torch.Tensor) -> torch.Tensor:
+    # coefs [..., T, k]; kernel(x, l) = Σ_i c_i φ_i(x) φ_i(l)
+    lm = landmarks.to(evecs.device).long()
+    phi_l = evecs[..., lm, :]  # [..., L, k]
+    out = torch.einsum("...nk,...tk,...lk->...nlt", evecs, coefs, phi_l)
+    return out.flatten(-2)  # [..., n, L*T]
+
+
+def landmark_hks(evals: torch.Tensor, evecs: torch.Tensor, landmarks: torch.Tensor, n_times: int = 8) -> torch.Tensor:
+    """Heat kernels centred at ``landmarks`` ``[L]`` (vertex indices) → ``[..., n, L * n_times]``.
+
+    Column ``l * n_times + t`` is ``k_t(x, landmark_l)``, normalised by the heat trace.
+    """
+    times = hks_times(evals, n_times)
+    coefs = torch.exp(-evals[..., None, :] * times[..., :, None])
+    coefs = coefs / coefs.sum(-1, keepdim=True)
+    return _landmark(evecs, coefs, landmarks)
+
+
+def landmark_wks(evals: torch.Tensor, evecs: torch.Tensor, landmarks: torch.Tensor, n_energies: int = 16) -> torch.Tensor:
+    """Wave kernels centred at ``landmarks`` ``[L]`` → ``[..., n, L * n_energies]``."""
+    g = _wks_filters(evals, n_energies)
+    g = g / g.sum(-1, keepdim=True).clamp_min(torch.finfo(g.dtype).tiny)
+    return _landmark(evecs, g, landmarks)

@@ -1,0 +1,95 @@
+"""Generalized sparse symmetric eigensolver for ``W φ = λ M φ`` (smallest eigenvalues).
+
+Shift-invert Lanczos (ARPACK) on the symmetrically scaled standard problem
+``M^-½ W M^-½ ψ = λ ψ`` with one sparse LU factorisation of ``W + σM``. Compared with
+``eigsh(W, k, M, sigma=...)`` this drops ARPACK's B-inner products and its generalized-mode
+bookkeeping, and uses a smaller Lanczos basis (``ncv ≈ 1.6k``), which measured fastest here
+(see ``benchmarks/basis.py``). A block Krylov variant with BLAS-3 orthogonalisation was tried and
+lost: it needed about twice the number of solves to reach 1e-9 residuals on FAUST meshes.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+__all__ = ["eigsh_smallest", "relative_residuals"]
+
+
+def relative_residuals(W: sp.spmatrix, M: np.ndarray | sp.spmatrix, evals: np.ndarray, evecs: np.ndarray) -> np.ndarray:
+    """``‖Wφ − λMφ‖ / ‖Wφ‖`` for each column φ of ``evecs`` ``[n, k]``.
+
+    For zero modes (``λ ≤ 1e-8 λ_max``) the ratio is meaningless (``Wφ ≈ 0``); there the
+    denominator is ``λ_max ‖Mφ‖`` instead.
+    """
+    Mx = M[:, None] * evecs if isinstance(M, np.ndarray) else M @ evecs
+    Wx = W @ evecs
+    r = np.linalg.norm(Wx - Mx * evals[None, :], axis=0)
+    lam_max = max(float(np.abs(evals).max()), np.finfo(np.float64).tiny)
+    zero = np.abs(evals) <= 1e-8 * lam_max
+    denom = np.where(zero, lam_max * np.linalg.norm(Mx, axis=0), np.linalg.norm(Wx, axis=0))
+    return r / np.maximum(denom, np.finfo(np.float64).tiny)
+
+
+def eigsh_smallest(
+    W: sp.spmatrix,
+    M: np.ndarray | sp.spmatrix,
+    k: int,
+    *,
+    tol: float = 1e-10,
+    sigma: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` with ``W`` symmetric PSD and ``M`` SPD.
+
+    Args:
+        W: ``[n, n]`` sparse stiffness.
+        M: ``[n]`` lumped mass or ``[n, n]`` sparse (FEM) mass.
+        k: number of pairs, ``1 ≤ k < n``.
+        tol: ARPACK's relative accuracy of the Ritz values of the shift-inverted operator.
+        sigma: shift, default ``1e-2 / trace(M)`` (below the first non-zero eigenvalue of any
+            connected surface, whatever its units; eigenvalues scale as 1/area).
+
+    Returns:
+        ``evals`` ``[k]`` ascending (units: 1/area) and ``evecs`` ``[n, k]``, M-orthonormal,
+        signs fixed so that each vector's largest-magnitude entry is positive.
+    """
+    n = W.shape[0]
+    if not 1 <= k < n:
+        raise ValueError(f"k must be in [1, {n - 1}] for a shape with {n} vertices, got k={k}")
+    diag_mass = isinstance(M, np.ndarray)
+    Msp = sp.diags(M) if diag_mass else sp.csr_matrix(M)
+    if n <= max(3 * k, 500):
+        # Small problems: a dense generalized solve is exact and faster.
+        evals, evecs = sla.eigh(W.toarray(), Msp.toarray(), subset_by_index=[0, k - 1])
+        return evals, _fix_signs(evecs)
+    if sigma is None:
+        sigma = 1e-2 / float(Msp.diagonal().sum())
+    lu = spla.splu((W + sigma * Msp).tocsc())
+    if diag_mass:
+        d = np.sqrt(M)
+        op = spla.LinearOperator(
+            (n, n),
+            matvec=lambda x: d * lu.solve(d * x),
+            matmat=lambda X: d[:, None] * lu.solve(np.asfortranarray(d[:, None] * X)),
+            dtype=np.float64,
+        )
+        # v0 = M^½·1 is the constant mode in scaled coordinates: a fixed start makes runs repeatable.
+        mu, psi = spla.eigsh(op, k, which="LM", ncv=min(n, int(1.6 * k) + 20), tol=tol, v0=d.copy())
+        evecs = psi / d[:, None]
+    else:
+        mu, evecs = spla.eigsh(
+            W.tocsc(), k, Msp.tocsc(), sigma=-sigma, tol=tol, v0=np.ones(n),
+            OPinv=spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64),
+        )
+        mu = 1.0 / (mu + sigma)
+    evals = 1.0 / mu - sigma
+    order = np.argsort(evals)
+    return evals[order], _fix_signs(evecs[:, order])
+
+
+def _fix_signs(evecs: np.ndarray) -> np.ndarray:
+    idx = np.argmax(np.abs(evecs), axis=0)
+    signs = np.sign(evecs[idx, np.arange(evecs.shape[1])])
+    signs[signs == 0] = 1.0
+    return evecs * signs[None, :]

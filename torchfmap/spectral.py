@@ -1,0 +1,136 @@
+"""Spectral bases of shapes: the Laplace–Beltrami eigenbasis and its modified variants.
+
+A :class:`SpectralBasis` holds ``evals`` ``[k]`` (ascending, units 1/area), ``evecs`` ``[n, k]``
+(M-orthonormal: ``Φᵀ M Φ = I``) and ``mass`` ``[n]`` (lumped mass, units area) as torch tensors.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from .cache import cache_key, load_entry, save_entry
+from .eigensolver import eigsh_smallest
+from .operators import laplacian_and_mass
+from .shape import Shape
+
+__all__ = ["SpectralBasis", "compute_basis", "project", "reconstruct"]
+
+
+@dataclass
+class SpectralBasis:
+    """Eigenbasis of a shape.
+
+    Attributes:
+        evals: ``[k]`` eigenvalues, ascending, first ≈ 0 for a closed connected surface.
+        evecs: ``[n, k]`` eigenvectors, ``evecsᵀ diag(mass) evecs = I``.
+        mass: ``[n]`` lumped vertex areas (for a FEM mass basis, its row sums).
+    """
+
+    evals: torch.Tensor
+    evecs: torch.Tensor
+    mass: torch.Tensor
+
+    @property
+    def k(self) -> int:
+        return int(self.evals.shape[0])
+
+    @property
+    def n(self) -> int:
+        return int(self.evecs.shape[0])
+
+    def truncate(self, k: int) -> "SpectralBasis":
+        """The first ``k`` pairs (no recomputation)."""
+        if k > self.k:
+            raise ValueError(f"cannot truncate a basis of {self.k} eigenpairs to {k}")
+        return SpectralBasis(self.evals[:k], self.evecs[:, :k], self.mass)
+
+    def to(self, *args, **kwargs) -> "SpectralBasis":
+        """Move/cast like :meth:`torch.Tensor.to` (e.g. ``basis.to(torch.float32)``, ``basis.to('cuda')``)."""
+        return SpectralBasis(self.evals.to(*args, **kwargs), self.evecs.to(*args, **kwargs), self.mass.to(*args, **kwargs))
+
+    def project(self, f: torch.Tensor) -> torch.Tensor:
+        """Coefficients ``Φᵀ M f``: ``f`` ``[n]`` or ``[n, d]`` → ``[k]`` or ``[k, d]``."""
+        return project(f, self.evecs, self.mass)
+
+    def reconstruct(self, a: torch.Tensor) -> torch.Tensor:
+        """Functions ``Φ a``: ``a`` ``[k]`` or ``[k, d]`` → ``[n]`` or ``[n, d]``."""
+        return reconstruct(a, self.evecs)
+
+
+def project(f: torch.Tensor, evecs: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """Spectral coefficients ``Φᵀ M f`` of ``f`` ``[n]``/``[n, d]`` on ``evecs`` ``[n, k]``, ``mass`` ``[n]``."""
+    if f.shape[0] != evecs.shape[0]:
+        raise ValueError(f"function has {f.shape[0]} values but the basis has {evecs.shape[0]} vertices")
+    if f.dim() == 1:
+        return evecs.T @ (mass * f)
+    return evecs.T @ (mass[:, None] * f)
+
+
+def reconstruct(a: torch.Tensor, evecs: torch.Tensor) -> torch.Tensor:
+    """Functions ``Φ a`` from coefficients ``a`` ``[k]``/``[k, d]`` on ``evecs`` ``[n, k]``."""
+    if a.shape[0] != evecs.shape[1]:
+        raise ValueError(f"{a.shape[0]} coefficients but the basis has {evecs.shape[1]} functions")
+    return evecs @ a
+
+
+def _solve(shape: Shape, k: int, laplacian: str, mass: str, potential: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    W, M = laplacian_and_mass(shape, laplacian=laplacian, mass=mass)
+    if k >= shape.n_verts:
+        raise ValueError(f"k={k} eigenpairs requested but {shape._label()} has only {shape.n_verts} vertices (k ≤ n − 1)")
+    if potential is not None:
+        # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.
+        Mdiag = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
+        W = (W + sp.diags(Mdiag * potential)).tocsr()
+    evals, evecs = eigsh_smallest(W, M, k)
+    lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
+    return evals, evecs, lumped
+
+
+def compute_basis(
+    shape: Shape,
+    k: int,
+    *,
+    laplacian: str = "cotan",
+    mass: str = "lumped",
+    potential: np.ndarray | None = None,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    cache: bool = True,
+    cache_dir: str | os.PathLike | None = None,
+) -> SpectralBasis:
+    """The ``k`` lowest eigenpairs of ``W φ = λ M φ`` on ``shape`` as it is (no rescaling).
+
+    Args:
+        shape: a mesh or point cloud.
+        k: number of eigenpairs (``k ≤ n − 1``).
+        laplacian: ``"cotan"`` or ``"robust"`` (see :func:`torchfmap.operators.laplacian_and_mass`).
+        mass: ``"lumped"`` (barycentric, default) or ``"fem"``.
+        potential: optional ``[n]`` non-negative potential for a Hamiltonian basis ``W + M diag(v)``.
+        dtype, device: of the returned tensors (computed in float64 regardless).
+        cache: read/write the disk cache (:mod:`torchfmap.cache`). A cached basis with more
+            eigenpairs is truncated instead of recomputed.
+        cache_dir: cache directory override.
+
+    Returns:
+        :class:`SpectralBasis` with ``evals`` ``[k]``, ``evecs`` ``[n, k]``, ``mass`` ``[n]``.
+    """
+    params = {"laplacian": laplacian, "mass": mass}
+    if potential is not None:
+        potential = np.asarray(potential, dtype=np.float64)
+        if potential.shape != (shape.n_verts,):
+            raise ValueError(f"potential must have shape [{shape.n_verts}], got {list(potential.shape)}")
+        params["potential"] = __import__("hashlib").sha256(potential.tobytes()).hexdigest()
+    key = cache_key("basis", shape.verts, shape.faces, params)
+    entry = load_entry(key, cache_dir) if cache else None
+    if entry is not None and entry["evals"].shape[0] >= k:
+        evals, evecs, lumped = entry["evals"][:k], entry["evecs"][:, :k], entry["mass"]
+    else:
+        evals, evecs, lumped = _solve(shape, k, laplacian, mass, potential)
+        if cache:
+            save_entry(key, {"evals": evals, "evecs": evecs, "mass": lumped}, cache_dir)
+    to = dict(dtype=dtype, device=device)
+    return SpectralBasis(torch.as_tensor(evals, **to), torch.as_tensor(evecs, **to), torch.as_tensor(lumped, **to))
