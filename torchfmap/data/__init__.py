@@ -1,0 +1,29 @@
+"""Data: shape collections in the standard layout and a generated family of articulated bodies."""
+from .datasets import (
+    GroundTruth,
+    ShapeDataset,
+    faust_split,
+    ground_truth_map,
+    names_in_range,
+    pairs,
+    read_pairs_file,
+    read_vts,
+)
+from .synthetic import (
+    JOINT_NAMES,
+    JOINT_PARENTS,
+    BodyTemplate,
+    articulated_body,
+    body_template,
+    random_pose,
+    remesh_variant,
+    shape_family,
+    write_dataset,
+)
+
+__all__ = [
+    "ShapeDataset", "GroundTruth", "faust_split", "names_in_range", "pairs", "read_pairs_file",
+    "read_vts", "ground_truth_map",
+    "JOINT_NAMES", "JOINT_PARENTS", "BodyTemplate", "articulated_body", "body_template",
+    "random_pose", "remesh_variant", "shape_family", "write_dataset",
+]

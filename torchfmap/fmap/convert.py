@@ -1,0 +1,99 @@
+"""Conversions between functional maps and point maps, and exact nearest neighbours.
+
+``p2p_yx`` ``[n_y]`` sends each vertex of Y to a vertex of X; ``C_xy = Φ_y⁺ Π_yx Φ_x`` ``[k_y, k_x]``.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["knn", "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "pointmap_to_fmap", "soft_pointmap"]
+
+
+def knn(query: torch.Tensor, ref: torch.Tensor, k: int = 1, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact Euclidean nearest neighbours by blocked matrix products (fast in 20–200 dimensions).
+
+    Args:
+        query: ``[q, d]``; ref: ``[r, d]``; k: neighbours per query; chunk: queries per block
+            (memory ``chunk × r``).
+
+    Returns:
+        ``dist`` ``[q, k]`` (Euclidean) and ``idx`` ``[q, k]`` (int64 rows of ``ref``). With ``k=1``
+        the last dimension is dropped.
+    """
+    if query.shape[-1] != ref.shape[-1]:
+        raise ValueError(f"query has dimension {query.shape[-1]} but reference has {ref.shape[-1]}")
+    ref_sq = (ref * ref).sum(-1)
+    dists, idxs = [], []
+    for s in range(0, query.shape[0], chunk):
+        q = query[s : s + chunk]
+        d2 = ref_sq[None, :] - 2.0 * (q @ ref.T)  # |q|² is constant per row: not needed for argmin
+        if k == 1:
+            val, idx = d2.min(-1, keepdim=True)
+        else:
+            val, idx = torch.topk(d2, k, dim=-1, largest=False)
+        dists.append((val + (q * q).sum(-1, keepdim=True)).clamp_min(0).sqrt())
+        idxs.append(idx)
+    dist, idx = torch.cat(dists), torch.cat(idxs)
+    return (dist[:, 0], idx[:, 0]) if k == 1 else (dist, idx)
+
+
+def _check(C: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor) -> None:
+    if C.shape[-1] > evecs_x.shape[-1] or C.shape[-2] > evecs_y.shape[-1]:
+        raise ValueError(
+            f"functional map of size {list(C.shape[-2:])} (k_y, k_x) needs at least {C.shape[-1]} basis functions on X "
+            f"and {C.shape[-2]} on Y; got {evecs_x.shape[-1]} and {evecs_y.shape[-1]}"
+        )
+
+
+def fmap_to_pointmap(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor) -> torch.Tensor:
+    """``p2p_yx`` ``[n_y]``: each row of ``Φ_y C_xy`` matched to its nearest row of ``Φ_x``.
+
+    Args:
+        C_xy: ``[k_y, k_x]``; evecs_x: ``[n_x, ≥k_x]``; evecs_y: ``[n_y, ≥k_y]``.
+    """
+    _check(C_xy, evecs_x, evecs_y)
+    ky, kx = C_xy.shape
+    return knn(evecs_y[:, :ky] @ C_xy, evecs_x[:, :kx])[1]
+
+
+def adjoint_fmap_to_pointmap(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor) -> torch.Tensor:
+    """``p2p_yx`` ``[n_y]`` by the adjoint: rows of ``Φ_y`` matched to rows of ``Φ_x C_xyᵀ``.
+
+    Exact for orthogonal ``C`` like :func:`fmap_to_pointmap`, but better behaved for non-orthogonal
+    maps because it compares delta functions pushed forward rather than pulled back (Ezuz & Ben-Chen 2017).
+    """
+    _check(C_xy, evecs_x, evecs_y)
+    ky, kx = C_xy.shape
+    return knn(evecs_y[:, :ky], evecs_x[:, :kx] @ C_xy.T)[1]
+
+
+def pointmap_to_fmap(p2p_yx: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, mass_y: torch.Tensor | None = None) -> torch.Tensor:
+    """``C_xy = Φ_y⁺ Π_yx Φ_x`` ``[k_y, k_x]`` with the mass-weighted pseudo-inverse ``Φ_y⁺ = Φ_yᵀ M_y``.
+
+    Args:
+        p2p_yx: ``[n_y]`` int64; evecs_x: ``[n_x, k_x]``; evecs_y: ``[n_y, k_y]``; mass_y: ``[n_y]``
+            (if ``None``, the least-squares pseudo-inverse of ``Φ_y``).
+    """
+    if p2p_yx.shape[0] != evecs_y.shape[0]:
+        raise ValueError(f"point map has {p2p_yx.shape[0]} entries but Y has {evecs_y.shape[0]} vertices")
+    pulled = evecs_x[p2p_yx]
+    if mass_y is None:
+        return torch.linalg.lstsq(evecs_y, pulled).solution
+    return evecs_y.T @ (mass_y[:, None] * pulled)
+
+
+def soft_pointmap(
+    emb_y: torch.Tensor, emb_x: torch.Tensor, tau: float = 0.07, normalize: bool = False
+) -> torch.Tensor:
+    """Dense soft map ``Π_yx`` ``[n_y, n_x]``: row-softmax of ``−‖e_y − e_x‖² / τ`` (or cosine / τ).
+
+    Args:
+        emb_y: ``[n_y, d]``, emb_x: ``[n_x, d]`` embeddings (spectral ``Φ C`` rows or features).
+        tau: temperature (units of squared embedding distance).
+        normalize: use cosine similarity of L2-normalised embeddings instead of distances.
+    """
+    if normalize:
+        logits = torch.nn.functional.normalize(emb_y, dim=-1) @ torch.nn.functional.normalize(emb_x, dim=-1).T / tau
+    else:
+        logits = -torch.cdist(emb_y, emb_x).pow(2) / tau
+    return torch.softmax(logits, dim=-1)

@@ -1,0 +1,71 @@
+"""Refinement of functional maps: spectral ICP and ZoomOut."""
+from __future__ import annotations
+
+import torch
+
+from .convert import fmap_to_pointmap, pointmap_to_fmap
+
+__all__ = ["icp_refine", "zoomout"]
+
+
+def icp_refine(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, n_iter: int = 10, tol: float = 1e-10) -> torch.Tensor:
+    """Spectral ICP (Ovsjanikov et al. 2012): alternate nearest neighbours and orthogonal Procrustes.
+
+    Args:
+        C_xy: ``[k_y, k_x]`` initial map; evecs_x ``[n_x, ≥k_x]``; evecs_y ``[n_y, ≥k_y]``.
+
+    Returns:
+        The refined ``C_xy`` ``[k_y, k_x]`` (orthonormal rows or columns).
+    """
+    ky, kx = C_xy.shape
+    phi_x, phi_y = evecs_x[:, :kx], evecs_y[:, :ky]
+    C = C_xy
+    for _ in range(n_iter):
+        p2p = fmap_to_pointmap(C, phi_x, phi_y)
+        # argmin over orthogonal C of ‖Φ_y C − Φ_x[p2p]‖: Procrustes on Φ_yᵀ Φ_x[p2p].
+        U, _, Vh = torch.linalg.svd(phi_y.T @ phi_x[p2p], full_matrices=False)
+        C_new = U @ Vh
+        if torch.linalg.norm(C_new - C) <= tol * max(1.0, float(torch.linalg.norm(C))):
+            return C_new
+        C = C_new
+    return C
+
+
+def zoomout(
+    C_xy: torch.Tensor,
+    evecs_x: torch.Tensor,
+    evecs_y: torch.Tensor,
+    mass_y: torch.Tensor,
+    k_final: int | None = None,
+    step: int = 1,
+    *,
+    return_p2p: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """ZoomOut (Melzi et al. 2019): grow ``C`` from its size to ``k_final`` by ``step``, alternating
+    point-map extraction and projection into the next larger bases.
+
+    Args:
+        C_xy: ``[k0_y, k0_x]`` initial map; evecs_x ``[n_x, K_x]``; evecs_y ``[n_y, K_y]``; mass_y ``[n_y]``.
+        k_final: final size (default ``min(K_x, K_y)``); both sides grow together from their start.
+        step: eigenfunctions added per iteration.
+        return_p2p: also return the final ``p2p_yx`` ``[n_y]``.
+
+    Returns:
+        ``C_xy`` ``[k_final, k_final]`` (and ``p2p_yx``).
+    """
+    kmax = min(evecs_x.shape[1], evecs_y.shape[1])
+    k_final = kmax if k_final is None else k_final
+    if k_final > kmax:
+        raise ValueError(f"ZoomOut to k={k_final} needs that many basis functions; bases have {evecs_x.shape[1]} and {evecs_y.shape[1]}")
+    C = C_xy
+    ky, kx = C.shape
+    while True:
+        p2p = fmap_to_pointmap(C, evecs_x, evecs_y)
+        if max(ky, kx) >= k_final:
+            break
+        ky, kx = min(ky + step, k_final), min(kx + step, k_final)
+        C = pointmap_to_fmap(p2p, evecs_x[:, :kx], evecs_y[:, :ky], mass_y)
+    if C.shape != (k_final, k_final):
+        C = pointmap_to_fmap(p2p, evecs_x[:, :k_final], evecs_y[:, :k_final], mass_y)
+        p2p = fmap_to_pointmap(C, evecs_x, evecs_y)
+    return (C, p2p) if return_p2p else C

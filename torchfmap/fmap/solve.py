@@ -1,0 +1,182 @@
+"""Functional-map energies and their exact minimisers.
+
+Unknown: ``C_xy`` ``[B, k_y, k_x]``. Given spectral descriptors ``A = Φ_xᵀ M_x F_x`` ``[B, k_x, d]``
+and ``Bc = Φ_yᵀ M_y F_y`` ``[B, k_y, d]``, the energy is
+
+    w_desc ‖C A − Bc‖² + w_lap Σ_ij D_ij C_ij² + w_dcomm Σ_f ‖C X_f − Y_f C‖² + w_orient Σ_f ‖C O^x_f − O^y_f C‖²
+
+with ``D`` a Laplacian mask (plain eigenvalue differences, i.e. ``‖CΛ_x − Λ_yC‖²``, or the resolvent
+mask of Ren et al. 2019), ``X_f, Y_f`` multiplicative operators ``Φᵀ M diag(f) Φ`` (Nogneng &
+Ovsjanikov 2017) and ``O_f`` orientation operators (Ren et al. 2018). It is quadratic in ``C``.
+Without the coupling (operator) terms it separates into one ``k_x × k_x`` system per row of ``C``,
+solved as one batched linear solve (:func:`solve_rowwise`, shared with the differentiable layer);
+with them, the normal equations of ``vec(C)`` are solved densely (fine for ``k ≤ ~50``, which is
+where these terms are used: the refinement then goes to higher ``k``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+__all__ = ["laplacian_mask", "solve_rowwise", "solve_fmap", "descriptor_commutativity_operators", "orientation_operators"]
+
+
+def laplacian_mask(evals_x: torch.Tensor, evals_y: torch.Tensor, kind: str = "resolvent", gamma: float = 0.5) -> torch.Tensor:
+    """Penalty ``D`` ``[..., k_y, k_x]`` with ``Σ D_ij C_ij²`` the Laplacian-commutativity energy.
+
+    Args:
+        evals_x: ``[..., k_x]``, evals_y: ``[..., k_y]`` eigenvalues (units 1/area).
+        kind: ``"difference"``: ``(λ^y_i − λ^x_j)²``, exactly ``‖C Λ_x − Λ_y C‖²``;
+            ``"resolvent"``: the resolvent mask of Ren et al. 2019 on eigenvalues normalised by the
+            largest of both shapes (dimensionless, in ``[0, 2]``).
+        gamma: resolvent exponent.
+    """
+    if kind == "difference":
+        return (evals_y[..., :, None] - evals_x[..., None, :]) ** 2
+    if kind != "resolvent":
+        raise ValueError(f"unknown mask {kind!r} (expected 'resolvent' or 'difference')")
+    scale = torch.maximum(evals_x.amax(-1, keepdim=True), evals_y.amax(-1, keepdim=True))
+    lx = (evals_x / scale).clamp_min(0) ** gamma
+    ly = (evals_y / scale).clamp_min(0) ** gamma
+    re_x, im_x = lx / (lx**2 + 1), 1 / (lx**2 + 1)
+    re_y, im_y = ly / (ly**2 + 1), 1 / (ly**2 + 1)
+    return (re_y[..., :, None] - re_x[..., None, :]) ** 2 + (im_y[..., :, None] - im_x[..., None, :]) ** 2
+
+
+def solve_rowwise(coef_x: torch.Tensor, coef_y: torch.Tensor, mask: torch.Tensor, lam: float | torch.Tensor) -> torch.Tensor:
+    """Minimiser of ``‖C A − Bc‖² + λ Σ_ij D_ij C_ij²``: row ``i`` solves ``(A Aᵀ + λ diag(D_i)) c_i = A b_i``.
+
+    Args:
+        coef_x: ``A`` ``[B, k_x, d]``; coef_y: ``Bc`` ``[B, k_y, d]``; mask: ``D`` ``[B, k_y, k_x]``.
+        lam: weight ``λ ≥ 0`` (float or 0-d tensor).
+
+    Returns:
+        ``C_xy`` ``[B, k_y, k_x]``, differentiable in all inputs.
+    """
+    if coef_x.shape[-1] != coef_y.shape[-1]:
+        raise ValueError(f"descriptor counts differ: {coef_x.shape[-1]} on X, {coef_y.shape[-1]} on Y")
+    AAt = coef_x @ coef_x.transpose(-1, -2)  # [B, k_x, k_x]
+    rhs = coef_y @ coef_x.transpose(-1, -2)  # [B, k_y, k_x]: row i is A b_i
+    lhs = AAt[:, None, :, :] + torch.diag_embed(lam * mask)  # [B, k_y, k_x, k_x]
+    return torch.linalg.solve(lhs, rhs.unsqueeze(-1)).squeeze(-1)
+
+
+def _commutator_normal(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
+    """``LᵀL`` for ``vec_r(C X − Y C) = L vec_r(C)`` (row-major vec); X ``[k_x,k_x]``, Y ``[k_y,k_y]``."""
+    kx, ky = X.shape[-1], Y.shape[-1]
+    L = torch.kron(torch.eye(ky, dtype=X.dtype, device=X.device), X.T.contiguous()) - torch.kron(Y.contiguous(), torch.eye(kx, dtype=X.dtype, device=X.device))
+    return L.T @ L
+
+
+def _operator_scale(ops: tuple[torch.Tensor, torch.Tensor]) -> float:
+    """Mean diagonal of ``Σ_f LᵀL`` (the Hessian of the commutativity term) per unknown of C."""
+    Ox, Oy = ops
+    kx, ky = Ox.shape[-1], Oy.shape[-1]
+    # trace(LᵀL) = k_y‖X‖² + k_x‖Y‖² − 2 tr(X) tr(Y)
+    tr = ky * (Ox**2).sum() + kx * (Oy**2).sum() - 2 * (Ox.diagonal(dim1=-2, dim2=-1).sum(-1) * Oy.diagonal(dim1=-2, dim2=-1).sum(-1)).sum()
+    return max(float(tr) / (kx * ky), 1e-300)
+
+
+def solve_fmap(
+    coef_x: torch.Tensor,
+    coef_y: torch.Tensor,
+    evals_x: torch.Tensor,
+    evals_y: torch.Tensor,
+    *,
+    w_desc: float = 1.0,
+    w_lap: float = 1e-2,
+    mask: str = "resolvent",
+    w_dcomm: float = 0.0,
+    dcomm_ops: tuple[torch.Tensor, torch.Tensor] | None = None,
+    w_orient: float = 0.0,
+    orient_ops: tuple[torch.Tensor, torch.Tensor] | None = None,
+    normalize_weights: bool = True,
+) -> torch.Tensor:
+    """Exact minimiser ``C_xy`` of the classical energy (see module docstring).
+
+    Args:
+        coef_x, coef_y: ``[k_x, d]``, ``[k_y, d]`` (or batched ``[B, ·, d]``) spectral descriptors.
+        evals_x, evals_y: ``[k_x]``, ``[k_y]`` (or ``[B, ·]``).
+        dcomm_ops: ``(X, Y)`` with ``X`` ``[d', k_x, k_x]`` and ``Y`` ``[d', k_y, k_y]`` multiplicative
+            operators (:func:`descriptor_commutativity_operators`).
+        orient_ops: ``(O_x, O_y)`` orientation operators of the same shapes (:func:`orientation_operators`).
+        normalize_weights: divide each term by the mean diagonal of its Hessian (its curvature per
+            entry of C), so the weights are relative and independent of units, k and descriptor
+            scale. With ``False`` the weights multiply the raw energies.
+
+    Returns:
+        ``C_xy`` ``[k_y, k_x]`` (``[B, k_y, k_x]`` for batched input).
+    """
+    batched = coef_x.dim() == 3
+    if not batched:
+        coef_x, coef_y, evals_x, evals_y = coef_x[None], coef_y[None], evals_x[None], evals_y[None]
+    D = laplacian_mask(evals_x, evals_y, mask)
+    kx, ky = coef_x.shape[1], coef_y.shape[1]
+    terms = [(w, ops) for w, ops in ((w_dcomm, dcomm_ops), (w_orient, orient_ops)) if w > 0 and ops is not None]
+    if normalize_weights:
+        # Hessian of the descriptor term is I ⊗ AAᵀ: mean diagonal ‖A‖²/k_x; of the mask term, mean(D).
+        w_desc = w_desc / max(float((coef_x**2).sum()) / (coef_x.shape[0] * kx), 1e-300)
+        w_lap = w_lap / max(float(D.mean()), 1e-300)
+        terms = [(w / _operator_scale(ops), ops) for w, ops in terms]
+    if not terms:
+        C = solve_rowwise(coef_x, coef_y, D, w_lap / max(w_desc, 1e-300))
+        return C if batched else C[0]
+    if coef_x.shape[0] != 1:
+        raise ValueError("operator terms are solved one pair at a time")
+    A, Bc = coef_x[0], coef_y[0]
+    eye_y = torch.eye(ky, dtype=A.dtype, device=A.device)
+    H = w_desc * torch.kron(eye_y, A @ A.T) + w_lap * torch.diag(D[0].reshape(-1))
+    g = w_desc * (Bc @ A.T).reshape(-1)
+    for w, (Ox, Oy) in terms:
+        for f in range(Ox.shape[0]):
+            H = H + w * _commutator_normal(Ox[f], Oy[f])
+    C = torch.linalg.solve(H, g).reshape(ky, kx)
+    return C[None] if batched else C
+
+
+def descriptor_commutativity_operators(descr: torch.Tensor, evecs: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """Multiplicative operators ``Φᵀ M diag(f) Φ`` ``[d, k, k]`` for descriptors ``descr`` ``[n, d]``."""
+    return torch.einsum("nk,nd,nl->dkl", evecs, mass[:, None] * descr, evecs)
+
+
+def orientation_operators(
+    verts: np.ndarray, faces: np.ndarray, descr: torch.Tensor, evecs: torch.Tensor, reverse: bool = False
+) -> torch.Tensor:
+    """Orientation operators ``[d, k, k]`` (Ren et al. 2018): ``g ↦ ⟨n × ∇f, ∇g⟩`` in the basis.
+
+    For a descriptor ``f`` the operator rotates its gradient by 90° in the tangent plane, which
+    flips sign under orientation reversal; commuting with it keeps a map orientation-preserving.
+    ``reverse=True`` flips the normals (for matching to a mirrored shape).
+    """
+    v = np.asarray(verts, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n, m = v.shape[0], f.shape[0]
+    e1, e2 = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
+    nrm = np.cross(e1, e2)
+    dblarea = np.linalg.norm(nrm, axis=1)
+    normal = nrm / dblarea[:, None]
+    if reverse:
+        normal = -normal
+    # Per-face gradient of the linear interpolant: ∇g = Σ_c g_c (n × e_c) / (2A), e_c the edge opposite corner c.
+    G = []
+    rows = np.repeat(np.arange(m), 3)
+    for axis in range(3):
+        vals = []
+        for c in range(3):
+            opp = v[f[:, (c + 2) % 3]] - v[f[:, (c + 1) % 3]]
+            vals.append(np.cross(normal, opp)[:, axis] / dblarea)
+        G.append(sp.csr_matrix((np.stack(vals, 1).ravel(), (rows, f.ravel())), shape=(m, n)))
+    face_area = 0.5 * dblarea
+    # Face-to-vertex averaging with barycentric weights (the adjoint of the lumped mass split).
+    F2V = sp.csr_matrix((np.repeat(face_area / 3.0, 3), (f.ravel(), rows)), shape=(n, m))
+    phi = evecs.detach().cpu().numpy().astype(np.float64)
+    grad_phi = [Gi @ phi for Gi in G]  # each [m, k]
+    descr_np = descr.detach().cpu().numpy().astype(np.float64)
+    ops = []
+    for j in range(descr_np.shape[1]):
+        gf = np.stack([Gi @ descr_np[:, j] for Gi in G], 1)  # [m, 3]
+        rot = np.cross(normal, gf)
+        inner = sum(rot[:, a : a + 1] * grad_phi[a] for a in range(3))  # [m, k]: ⟨n×∇f, ∇φ_l⟩ per face
+        ops.append(phi.T @ (F2V @ inner))  # F2V carries the vertex areas, so this is Φᵀ M (·)
+    return torch.as_tensor(np.stack(ops), dtype=evecs.dtype, device=evecs.device)

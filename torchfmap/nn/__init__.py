@@ -1,0 +1,1 @@
+"""Differentiable functional-map layers, losses and descriptor networks."""
