@@ -1,0 +1,288 @@
+"""Tangent frames and per-vertex gradient operators, and the operator bundle DiffusionNet consumes.
+
+The gradient of a scalar function ``f`` ``[n]`` at vertex ``i`` is estimated in the tangent plane
+of ``i`` by least squares over its neighbourhood (mesh 1-ring edges, or ``k`` nearest neighbours for
+a point cloud), as in DiffusionNet (Sharp et al. 2022): with ``a_ij ∈ R²`` the edge ``v_j − v_i``
+written in the tangent basis of ``i``, ``∇f(i) = argmin_g Σ_j (a_ijᵀ g − (f_j − f_i))²``. The result
+is exact for functions linear in space on a flat neighbourhood. The two components form sparse
+operators ``gradX``, ``gradY`` ``[n, n]`` (units 1/length); the 3D gradient is
+``gradX f · basisX + gradY f · basisY``.
+
+All functions in this module except :func:`diffusion_operators` are pure numpy/scipy.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from .cache import cache_key, load_entry, save_entry
+from .shape import Shape
+from .spectral import compute_basis
+
+__all__ = [
+    "vertex_normals",
+    "tangent_frames",
+    "neighbourhood_edges",
+    "gradient_operators",
+    "DiffusionOperators",
+    "diffusion_operators",
+]
+
+_GRAD_VERSION = 1  # bump when the gradient construction changes (invalidates cached operators)
+
+
+def _knn(verts: np.ndarray, k: int) -> np.ndarray:
+    """``[n, k]`` indices of the ``k`` nearest other points of each point."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, verts.shape[0] - 1)
+    _, idx = cKDTree(verts).query(verts, k=k + 1)
+    # The point itself is normally column 0, but with duplicate points it may appear elsewhere.
+    self_col = idx == np.arange(verts.shape[0])[:, None]
+    keep = ~self_col
+    keep[self_col.sum(1) == 0, -1] = False  # no self found: drop the farthest to keep k columns
+    return idx[keep].reshape(verts.shape[0], k)
+
+
+def _pca_normals(verts: np.ndarray, k: int = 30) -> np.ndarray:
+    """``[n, 3]`` unit normals from the smallest principal direction of each kNN neighbourhood,
+    oriented away from the centroid (a heuristic: consistent for clouds star-shaped about their
+    centroid, possibly flipped in places on others)."""
+    nbr = _knn(verts, k)
+    pts = verts[nbr] - verts[nbr].mean(1, keepdims=True)  # [n, k, 3]
+    cov = np.einsum("nki,nkj->nij", pts, pts)
+    _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    normals = vecs[:, :, 0]
+    outward = verts - verts.mean(0)
+    flip = np.einsum("ij,ij->i", normals, outward) < 0
+    normals[flip] *= -1
+    return normals
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray | None, *, k_neighbors: int = 30) -> np.ndarray:
+    """Unit vertex normals ``[n, 3]`` (dimensionless).
+
+    Meshes: the area-weighted average of the adjacent face normals (the sum of the unnormalised
+    face cross products). Point clouds (``faces is None``): the PCA normal of the ``k_neighbors``
+    nearest neighbours, oriented away from the centroid. Vertices whose mesh normal vanishes fall
+    back to the PCA normal.
+    """
+    verts = np.asarray(verts, dtype=np.float64)
+    if faces is None:
+        return _pca_normals(verts, k_neighbors)
+    faces = np.asarray(faces, dtype=np.int64)
+    v = verts[faces]
+    fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # [m, 3], norm = 2 × area
+    normals = np.zeros_like(verts)
+    for c in range(3):
+        np.add.at(normals, faces[:, c], fn)
+    length = np.linalg.norm(normals, axis=1)
+    scale = np.linalg.norm(fn, axis=1).max() if len(fn) else 1.0
+    bad = length <= 1e-12 * scale
+    if bad.any():
+        normals[bad] = _pca_normals(verts, k_neighbors)[bad]
+        length[bad] = 1.0
+    return normals / length[:, None]
+
+
+def tangent_frames(verts: np.ndarray, faces: np.ndarray | None, normals: np.ndarray | None = None) -> np.ndarray:
+    """Orthonormal frames ``[n, 3, 3]``: rows ``basisX``, ``basisY``, ``normal`` of each vertex.
+
+    ``basisX`` is ``e_x`` (or ``e_y`` where the normal is near ``±e_x``) projected onto the
+    tangent plane and normalised; ``basisY = normal × basisX`` (right-handed). The choice of
+    ``basisX`` is arbitrary; DiffusionNet's gradient features are invariant to it.
+    """
+    if normals is None:
+        normals = vertex_normals(verts, faces)
+    normals = np.asarray(normals, dtype=np.float64)
+    normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    cand = np.zeros_like(normals)
+    near_x = np.abs(normals[:, 0]) > 0.9
+    cand[~near_x, 0] = 1.0
+    cand[near_x, 1] = 1.0
+    bx = cand - np.einsum("ij,ij->i", cand, normals)[:, None] * normals
+    bx /= np.linalg.norm(bx, axis=1, keepdims=True)
+    by = np.cross(normals, bx)
+    return np.stack([bx, by, normals], axis=1)
+
+
+def neighbourhood_edges(verts: np.ndarray, faces: np.ndarray | None, *, k_neighbors: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """Directed edges ``(src, dst)`` (each ``[e]`` int64) of the gradient stencils.
+
+    Meshes: every mesh edge in both directions (the 1-ring). Point clouds: each point to its
+    ``k_neighbors`` nearest neighbours.
+    """
+    if faces is None:
+        nbr = _knn(np.asarray(verts, dtype=np.float64), k_neighbors)
+        src = np.repeat(np.arange(nbr.shape[0]), nbr.shape[1])
+        return src, nbr.ravel().astype(np.int64)
+    faces = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    e = np.unique(e, axis=0)
+    return e[:, 0], e[:, 1]
+
+
+def gradient_operators(
+    verts: np.ndarray,
+    faces: np.ndarray | None,
+    frames: np.ndarray,
+    *,
+    k_neighbors: int = 30,
+    eps: float = 1e-8,
+) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """Tangent-plane gradient components ``(gradX, gradY)``, each sparse ``[n, n]`` (units 1/length).
+
+    ``(gradX @ f)[i]`` and ``(gradY @ f)[i]`` are the components of the least-squares gradient of
+    ``f`` at vertex ``i`` along ``frames[i, 0]`` and ``frames[i, 1]``, fitted over the neighbourhood
+    of :func:`neighbourhood_edges`. Rows sum to zero (constants have zero gradient).
+
+    Args:
+        verts: ``[n, 3]`` positions.
+        faces: ``[m, 3]`` triangles, or ``None`` for a point cloud (kNN stencils).
+        frames: ``[n, 3, 3]`` from :func:`tangent_frames`.
+        k_neighbors: stencil size for point clouds.
+        eps: Tikhonov regularisation, relative to the mean eigenvalue of each stencil's 2×2 normal
+            matrix ``Σ_j a_ij a_ijᵀ``, so that degenerate stencils (collinear neighbours) stay well
+            posed; exactness on linear functions holds up to a relative error of about ``eps``.
+    """
+    verts = np.asarray(verts, dtype=np.float64)
+    n = verts.shape[0]
+    src, dst = neighbourhood_edges(verts, faces, k_neighbors=k_neighbors)
+    e = verts[dst] - verts[src]  # [E, 3]
+    ax = np.einsum("ij,ij->i", e, frames[src, 0])
+    ay = np.einsum("ij,ij->i", e, frames[src, 1])
+    # Per-vertex normal matrix G_i = Σ_j a_ij a_ijᵀ (2×2, symmetric).
+    gxx = np.bincount(src, ax * ax, minlength=n)
+    gxy = np.bincount(src, ax * ay, minlength=n)
+    gyy = np.bincount(src, ay * ay, minlength=n)
+    reg = eps * 0.5 * (gxx + gyy) + 1e-300
+    gxx, gyy = gxx + reg, gyy + reg
+    det = gxx * gyy - gxy * gxy
+    det[~(det > 0)] = np.inf  # a vertex without neighbours: zero gradient rows
+    ixx, ixy, iyy = gyy / det, -gxy / det, gxx / det
+    # Edge weights w_ij = G_i⁻¹ a_ij: ∇f(i) = Σ_j w_ij (f_j − f_i).
+    wx = ixx[src] * ax + ixy[src] * ay
+    wy = ixy[src] * ax + iyy[src] * ay
+    rows = np.concatenate([src, src])
+    cols = np.concatenate([dst, src])
+
+    def build(w: np.ndarray) -> sp.csr_matrix:
+        m = sp.coo_matrix((np.concatenate([w, -w]), (rows, cols)), shape=(n, n)).tocsr()  # duplicates summed
+        m.sort_indices()
+        return m
+
+    return build(wx), build(wy)
+
+
+@dataclass
+class DiffusionOperators:
+    """Everything a DiffusionNet forward needs for one shape (torch tensors).
+
+    Attributes:
+        mass: ``[n]`` lumped vertex areas (units length²).
+        evals: ``[k]`` Laplace–Beltrami eigenvalues, ascending (units 1/length²).
+        evecs: ``[n, k]`` eigenvectors, ``evecsᵀ diag(mass) evecs = I``.
+        gradX, gradY: sparse CSR ``[n, n]`` tangent gradient components (units 1/length).
+        frames: ``[n, 3, 3]`` rows ``basisX``, ``basisY``, ``normal`` per vertex.
+    """
+
+    mass: torch.Tensor
+    evals: torch.Tensor
+    evecs: torch.Tensor
+    gradX: torch.Tensor
+    gradY: torch.Tensor
+    frames: torch.Tensor
+
+    @property
+    def n(self) -> int:
+        return int(self.mass.shape[0])
+
+    @property
+    def k(self) -> int:
+        return int(self.evals.shape[0])
+
+    def as_args(self) -> tuple[torch.Tensor, ...]:
+        """``(mass, evals, evecs, gradX, gradY)``, the operator arguments of ``DiffusionNet.forward``."""
+        return self.mass, self.evals, self.evecs, self.gradX, self.gradY
+
+    def to(self, *args, **kwargs) -> "DiffusionOperators":
+        """Move/cast every tensor like :meth:`torch.Tensor.to`."""
+        return DiffusionOperators(*(t.to(*args, **kwargs) for t in (self.mass, self.evals, self.evecs, self.gradX, self.gradY, self.frames)))
+
+
+def _to_torch_sparse(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n: int, dtype: torch.dtype, device) -> torch.Tensor:
+    m = sp.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()
+    m.sort_indices()
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(
+            torch.as_tensor(m.indptr, dtype=torch.int64),
+            torch.as_tensor(m.indices, dtype=torch.int64),
+            torch.as_tensor(m.data, dtype=dtype),
+            size=(n, n),
+            device=device,
+        )
+
+
+def diffusion_operators(
+    shape: Shape,
+    k_eig: int = 128,
+    cache: bool = True,
+    cache_dir: str | os.PathLike | None = None,
+    *,
+    laplacian: str = "cotan",
+    k_neighbors: int = 30,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> DiffusionOperators:
+    """Spectral basis, tangent frames and gradient operators of ``shape`` for DiffusionNet.
+
+    The basis comes from :func:`torchfmap.spectral.compute_basis` (cached there); frames and the
+    gradient operators are cached here under their own key (as COO row/col/value arrays).
+    Nothing is rescaled: normalise the shape first (e.g. ``shape.normalized()``) if the network
+    should see unit-area geometry.
+
+    Args:
+        shape: mesh or point cloud.
+        k_eig: number of eigenpairs (``k_eig ≤ n − 1``).
+        cache, cache_dir: use the disk cache (:mod:`torchfmap.cache`) and its directory.
+        laplacian: ``"cotan"`` or ``"robust"`` (point clouds always use ``"robust"``).
+        k_neighbors: gradient stencil size for point clouds.
+        dtype, device: of the returned tensors (computed in float64).
+
+    Returns:
+        :class:`DiffusionOperators` with ``mass`` ``[n]``, ``evals`` ``[k]``, ``evecs`` ``[n, k]``,
+        ``gradX``/``gradY`` sparse CSR ``[n, n]`` and ``frames`` ``[n, 3, 3]``.
+    """
+    basis = compute_basis(shape, k_eig, laplacian=laplacian, dtype=dtype, device=device, cache=cache, cache_dir=cache_dir)
+    params = {"k_neighbors": k_neighbors if shape.faces is None else None, "version": _GRAD_VERSION}
+    key = cache_key("gradops", shape.verts, shape.faces, params)
+    entry = load_entry(key, cache_dir) if cache else None
+    if entry is None:
+        frames = tangent_frames(shape.verts, shape.faces)
+        gx, gy = gradient_operators(shape.verts, shape.faces, frames, k_neighbors=k_neighbors)
+        # Both are built from the same (row, col) list, so they share one CSR pattern: store it once.
+        rows = np.repeat(np.arange(shape.n_verts, dtype=np.int64), np.diff(gx.indptr))
+        cols = gx.indices.astype(np.int64)
+        if not (np.array_equal(gx.indptr, gy.indptr) and np.array_equal(gx.indices, gy.indices)):
+            raise RuntimeError("gradX and gradY sparsity patterns differ")  # cannot happen: same (row, col) input
+        vx, vy = gx.data, gy.data
+        entry = {"rows": rows, "cols": cols, "vals_x": vx, "vals_y": vy, "frames": frames}
+        if cache:
+            save_entry(key, entry, cache_dir)
+    n = shape.n_verts
+    to = dict(dtype=dtype, device=device)
+    return DiffusionOperators(
+        mass=basis.mass,
+        evals=basis.evals,
+        evecs=basis.evecs,
+        gradX=_to_torch_sparse(entry["rows"], entry["cols"], entry["vals_x"], n, dtype, device),
+        gradY=_to_torch_sparse(entry["rows"], entry["cols"], entry["vals_y"], n, dtype, device),
+        frames=torch.as_tensor(entry["frames"], **to),
+    )

@@ -1,0 +1,102 @@
+"""Unsupervised functional-map losses (SURFMNet, Deep Shells, ULRSSM families).
+
+Every loss takes batched maps ``C`` ``[B, k_y, k_x]`` and returns a scalar (``reduction="mean"``
+over the batch, ``"sum"``) or ``[B]`` (``"none"``). Squared Frobenius norms throughout.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "orthogonality_loss", "laplacian_commutativity_loss", "bijectivity_loss",
+    "descriptor_commutativity_loss", "coupling_loss", "dirichlet_loss", "FMapLoss",
+]
+
+
+def _reduce(x: torch.Tensor, reduction: str) -> torch.Tensor:
+    if reduction == "mean":
+        return x.mean()
+    if reduction == "sum":
+        return x.sum()
+    if reduction == "none":
+        return x
+    raise ValueError(f"unknown reduction {reduction!r} (expected 'mean', 'sum' or 'none')")
+
+
+def _sqnorm(x: torch.Tensor) -> torch.Tensor:
+    return (x**2).flatten(-2).sum(-1)
+
+
+def orthogonality_loss(C: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """``‖CᵀC − I‖²``: zero iff the map preserves the L² inner product (area-preserving)."""
+    eye = torch.eye(C.shape[-1], dtype=C.dtype, device=C.device)
+    return _reduce(_sqnorm(C.transpose(-1, -2) @ C - eye), reduction)
+
+
+def laplacian_commutativity_loss(C: torch.Tensor, evals_x: torch.Tensor, evals_y: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """``‖C Λ_x − Λ_y C‖²`` for ``C`` ``[B, k_y, k_x]`` with ``Λ_x`` of size ``k_x`` and ``Λ_y`` of size
+    ``k_y`` (each side its own eigenvalues, so rectangular maps are handled correctly); zero for isometries.
+
+    Args:
+        evals_x: ``[B, ≥k_x]``, evals_y: ``[B, ≥k_y]`` (units 1/area: normalise shapes to unit area
+            to make weights comparable).
+    """
+    ky, kx = C.shape[-2:]
+    diff = evals_x[..., None, :kx] - evals_y[..., :ky, None]
+    return _reduce(_sqnorm(C * diff), reduction)
+
+
+def bijectivity_loss(C_xy: torch.Tensor, C_yx: torch.Tensor, reduction: str = "mean", both: bool = True) -> torch.Tensor:
+    """``‖C_yx C_xy − I‖²`` (+ ``‖C_xy C_yx − I‖²`` if ``both``): the two maps invert each other."""
+    eye_x = torch.eye(C_xy.shape[-1], dtype=C_xy.dtype, device=C_xy.device)
+    loss = _sqnorm(C_yx @ C_xy - eye_x)
+    if both:
+        eye_y = torch.eye(C_xy.shape[-2], dtype=C_xy.dtype, device=C_xy.device)
+        loss = loss + _sqnorm(C_xy @ C_yx - eye_y)
+    return _reduce(loss, reduction)
+
+
+def descriptor_commutativity_loss(C: torch.Tensor, ops_x: torch.Tensor, ops_y: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """``Σ_f ‖C X_f − Y_f C‖²`` with multiplicative operators ``ops_x`` ``[B, F, k_x, k_x]``, ``ops_y`` ``[B, F, k_y, k_y]``."""
+    Cf = C.unsqueeze(1)
+    return _reduce(((Cf @ ops_x - ops_y @ Cf) ** 2).flatten(1).sum(-1), reduction)
+
+
+def coupling_loss(C_xy: torch.Tensor, C_soft: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """``‖C_xy − Φ_y⁺ Π_yx Φ_x‖²``: the functional map agrees with the soft point map's (Cao et al. 2023)."""
+    return _reduce(_sqnorm(C_xy - C_soft), reduction)
+
+
+def dirichlet_loss(pulled: torch.Tensor, stiffness_y: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """Dirichlet energy ``tr(Fᵀ W_y F)`` of ``F = Π_yx X`` ``[B, n_y, c]`` (e.g. the pulled-back
+    coordinates of X): small for smooth maps. ``stiffness_y``: ``[n_y, n_y]`` (sparse or dense) or a
+    list of B of them."""
+    mats = stiffness_y if isinstance(stiffness_y, (list, tuple)) else [stiffness_y] * pulled.shape[0]
+    energies = torch.stack([(pulled[b] * (mats[b] @ pulled[b])).sum() for b in range(pulled.shape[0])])
+    return _reduce(energies, reduction)
+
+
+class FMapLoss(torch.nn.Module):
+    """Weighted sum of the unsupervised losses; returns ``(total, {name: value})``.
+
+    Weights of zero skip a term. Expected keyword inputs: ``C_xy``, ``C_yx``, ``evals_x``,
+    ``evals_y`` and, for coupling, ``C_soft_xy`` / ``C_soft_yx``.
+    """
+
+    def __init__(self, w_bij: float = 1.0, w_orth: float = 1.0, w_lap: float = 0.0, w_couple: float = 1.0):
+        super().__init__()
+        self.weights = {"bij": w_bij, "orth": w_orth, "lap": w_lap, "couple": w_couple}
+
+    def forward(self, C_xy, C_yx, evals_x=None, evals_y=None, C_soft_xy=None, C_soft_yx=None):
+        terms: dict[str, torch.Tensor] = {}
+        w = self.weights
+        if w["bij"]:
+            terms["bij"] = bijectivity_loss(C_xy, C_yx)
+        if w["orth"]:
+            terms["orth"] = orthogonality_loss(C_xy) + orthogonality_loss(C_yx)
+        if w["lap"]:
+            terms["lap"] = laplacian_commutativity_loss(C_xy, evals_x, evals_y) + laplacian_commutativity_loss(C_yx, evals_y, evals_x)
+        if w["couple"] and C_soft_xy is not None:
+            terms["couple"] = coupling_loss(C_xy, C_soft_xy) + (coupling_loss(C_yx, C_soft_yx) if C_soft_yx is not None else 0.0)
+        total = sum(w[k] * v for k, v in terms.items())
+        return total, {k: v.detach() for k, v in terms.items()}
