@@ -3,9 +3,10 @@
 Shift-invert Lanczos (ARPACK) on the symmetrically scaled standard problem
 ``M^-½ W M^-½ ψ = λ ψ`` with one sparse LU factorisation of ``W + σM``. Compared with
 ``eigsh(W, k, M, sigma=...)`` this drops ARPACK's B-inner products and its generalized-mode
-bookkeeping, and uses a smaller Lanczos basis (``ncv ≈ 1.6k``), which measured fastest here
-(see ``benchmarks/basis.py``). A block Krylov variant with BLAS-3 orthogonalisation was tried and
-lost: it needed about twice the number of solves to reach 1e-9 residuals on FAUST meshes.
+bookkeeping. On a quiet machine this measured 1.2–1.6× faster than the scipy call at 5k–80k
+vertices; under load the two are at parity (``benchmarks/basis.py``). A smaller Lanczos basis
+(``ncv ≈ 1.6k``) was faster still but lost copies of repeated eigenvalues on symmetric meshes, and
+a block Krylov variant with BLAS-3 orthogonalisation needed about twice as many solves.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def eigsh_smallest(
     M: np.ndarray | sp.spmatrix,
     k: int,
     *,
-    tol: float = 1e-10,
+    tol: float = 1e-12,
     sigma: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` with ``W`` symmetric PSD and ``M`` SPD.
@@ -74,12 +75,14 @@ def eigsh_smallest(
             matmat=lambda X: d[:, None] * lu.solve(np.asfortranarray(d[:, None] * X)),
             dtype=np.float64,
         )
-        # v0 = M^½·1 is the constant mode in scaled coordinates: a fixed start makes runs repeatable.
-        mu, psi = spla.eigsh(op, k, which="LM", ncv=min(n, int(1.6 * k) + 20), tol=tol, v0=d.copy())
+        # A seeded random start makes runs repeatable. It must not be an eigenvector (the constant
+        # mode would be): Lanczos from an invariant subspace silently loses repeated eigenvalues.
+        v0 = np.random.default_rng(0).standard_normal(n)
+        mu, psi = spla.eigsh(op, k, which="LM", ncv=min(n, 2 * k + 20), tol=tol, v0=v0)
         evecs = psi / d[:, None]
     else:
         mu, evecs = spla.eigsh(
-            W.tocsc(), k, Msp.tocsc(), sigma=-sigma, tol=tol, v0=np.ones(n),
+            W.tocsc(), k, Msp.tocsc(), sigma=-sigma, tol=tol, v0=np.random.default_rng(0).standard_normal(n),
             OPinv=spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64),
         )
         mu = 1.0 / (mu + sigma)

@@ -62,7 +62,7 @@ def match_shapes(
     w_lap: float = 1e-2,
     w_dcomm: float = 1e-1,
     w_orient: float = 0.0,
-    mask: str = "difference",
+    mask: str = "resolvent",
     refine: str = "zoomout",
     icp_iters: int = 10,
     cache: bool = True,

@@ -206,6 +206,8 @@ def load_shape(
             raise ShapeError(f"{p}: unreadable {suffix[1:].upper()} file ({type(exc).__name__}: {exc})") from None
         if isinstance(geom, trimesh.Scene):
             geoms = list(geom.geometry.values())
+            if not geoms:
+                raise ShapeError(f"{p}: unreadable {suffix[1:].upper()} file (no vertices or faces found)")
             if len(geoms) != 1:
                 raise ShapeError(f"{p}: holds {len(geoms)} separate geometries; expected one mesh")
             geom = geoms[0]

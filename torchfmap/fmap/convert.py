@@ -9,12 +9,16 @@ import torch
 __all__ = ["knn", "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "pointmap_to_fmap", "soft_pointmap"]
 
 
-def knn(query: torch.Tensor, ref: torch.Tensor, k: int = 1, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+def knn(
+    query: torch.Tensor, ref: torch.Tensor, k: int = 1, chunk: int = 2048, dtype: torch.dtype | None = torch.float32
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact Euclidean nearest neighbours by blocked matrix products (fast in 20–200 dimensions).
 
     Args:
         query: ``[q, d]``; ref: ``[r, d]``; k: neighbours per query; chunk: queries per block
             (memory ``chunk × r``).
+        dtype: precision of the search (default float32, twice as fast as float64 and exact up to
+            ties closer than ~1e-6 of the embedding scale); ``None`` keeps the input's.
 
     Returns:
         ``dist`` ``[q, k]`` (Euclidean) and ``idx`` ``[q, k]`` (int64 rows of ``ref``). With ``k=1``
@@ -22,6 +26,8 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int = 1, chunk: int = 4096) -
     """
     if query.shape[-1] != ref.shape[-1]:
         raise ValueError(f"query has dimension {query.shape[-1]} but reference has {ref.shape[-1]}")
+    if dtype is not None:
+        query, ref = query.to(dtype), ref.to(dtype)
     ref_sq = (ref * ref).sum(-1)
     dists, idxs = [], []
     for s in range(0, query.shape[0], chunk):

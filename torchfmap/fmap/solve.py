@@ -37,15 +37,93 @@ def laplacian_mask(evals_x: torch.Tensor, evals_y: torch.Tensor, kind: str = "re
     if kind != "resolvent":
         raise ValueError(f"unknown mask {kind!r} (expected 'resolvent' or 'difference')")
     scale = torch.maximum(evals_x.amax(-1, keepdim=True), evals_y.amax(-1, keepdim=True))
-    lx = (evals_x / scale).clamp_min(0) ** gamma
-    ly = (evals_y / scale).clamp_min(0) ** gamma
+    # Clamp at the smallest normal number rather than 0: x**γ has an infinite derivative at 0, which
+    # made the gradient w.r.t. the eigenvalues −inf/NaN for an exact zero eigenvalue (value change ≤ tiny**γ).
+    tiny = torch.finfo(scale.dtype).tiny
+    lx = (evals_x / scale).clamp_min(tiny) ** gamma
+    ly = (evals_y / scale).clamp_min(tiny) ** gamma
     re_x, im_x = lx / (lx**2 + 1), 1 / (lx**2 + 1)
     re_y, im_y = ly / (ly**2 + 1), 1 / (ly**2 + 1)
     return (re_y[..., :, None] - re_x[..., None, :]) ** 2 + (im_y[..., :, None] - im_x[..., None, :]) ** 2
 
 
+class _RowwiseSolve(torch.autograd.Function):
+    """``C[..., i, :] = (G + diag(Dλ[..., i, :]))⁻¹ R[..., i, :]`` for SPD ``G`` ``[..., k_x, k_x]``.
+
+    Forward: one batched Cholesky factorisation of all ``k_y`` systems (LU if one is not positive
+    definite in floating point). Backward reuses the factor: with ``Γ = H⁻¹ ∂C`` row by row,
+    ``∂R = Γ``, ``∂G = −Σ_i γ_i c_iᵀ = −Γᵀ C`` and ``∂Dλ = −Γ ⊙ C``, so the ``[k_y, k_x, k_x]`` gradient
+    of the system matrices is never formed. Under ``create_graph`` the backward is itself a
+    differentiable solve (double backward works, at the cost of a second factorisation).
+    """
+
+    @staticmethod
+    def forward(ctx, G: torch.Tensor, R: torch.Tensor, lamD: torch.Tensor) -> torch.Tensor:
+        ky, kx = R.shape[-2], R.shape[-1]
+        batch = torch.broadcast_shapes(G.shape[:-2], R.shape[:-2], lamD.shape[:-2])
+        # empty + copy_ is several times faster than clone() of the expanded view
+        H = torch.empty((*batch, ky, kx, kx), dtype=R.dtype, device=R.device)
+        H.copy_(G.unsqueeze(-3).expand_as(H))
+        H.diagonal(dim1=-2, dim2=-1).add_(lamD)
+        L, info = torch.linalg.cholesky_ex(H)
+        if bool((info > 0).any()):
+            # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU, as before.
+            LU, piv = torch.linalg.lu_factor(H)
+            C = torch.linalg.lu_solve(LU, piv, R.unsqueeze(-1)).squeeze(-1)
+            ctx.factor = ("lu", LU, piv)
+        else:
+            C = _chol_solve(L, R)
+            ctx.factor = ("chol", L)
+        ctx.save_for_backward(G, lamD, C)
+        return C
+
+    @staticmethod
+    def backward(ctx, grad_C: torch.Tensor):
+        G, lamD, C = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            Gam = _RowwiseSolve.apply(G, grad_C, lamD)  # H symmetric: H⁻ᵀ = H⁻¹
+        elif ctx.factor[0] == "chol":
+            Gam = _chol_solve(ctx.factor[1], grad_C)
+        else:
+            # lu_solve(adjoint=True) solves Hᵀ x = g: exact even if H is only symmetric up to rounding.
+            Gam = torch.linalg.lu_solve(ctx.factor[1], ctx.factor[2], grad_C.unsqueeze(-1), adjoint=True).squeeze(-1)
+        gG = gR = gD = None
+        if ctx.needs_input_grad[0]:
+            gG = -(Gam.transpose(-1, -2) @ C)
+            gG = _sum_to(gG, G.shape)
+        if ctx.needs_input_grad[1]:
+            gR = Gam
+        if ctx.needs_input_grad[2]:
+            gD = _sum_to(-(Gam * C), lamD.shape)
+        return gG, gR, gD
+
+
+def _chol_solve(L: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Rows of ``R`` ``[..., k_y, k_x]`` solved against ``L Lᵀ`` (``L`` ``[..., k_y, k_x, k_x]``).
+
+    Two batched triangular solves; the second as a right-side solve with ``L`` itself, which avoids
+    transposing (copying) the factor and is several times faster than ``cholesky_solve`` here.
+    """
+    y = torch.linalg.solve_triangular(L, R.unsqueeze(-1), upper=False)
+    return torch.linalg.solve_triangular(L, y.transpose(-1, -2), upper=False, left=False).squeeze(-2)
+
+
+def _sum_to(x: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """Sum a broadcast gradient back to ``shape``."""
+    if x.shape == shape:
+        return x
+    lead = x.dim() - len(shape)
+    x = x.sum(tuple(range(lead))) if lead > 0 else x
+    dims = tuple(i for i, s in enumerate(shape) if s == 1 and x.shape[i] != 1)
+    return x.sum(dims, keepdim=True) if dims else x
+
+
 def solve_rowwise(coef_x: torch.Tensor, coef_y: torch.Tensor, mask: torch.Tensor, lam: float | torch.Tensor) -> torch.Tensor:
     """Minimiser of ``‖C A − Bc‖² + λ Σ_ij D_ij C_ij²``: row ``i`` solves ``(A Aᵀ + λ diag(D_i)) c_i = A b_i``.
+
+    The ``k_y`` systems are symmetric positive definite (for ``λ D ≥ 0`` and ``A Aᵀ`` or ``λ D_i``
+    positive definite): they are solved by one batched Cholesky factorisation, which the custom
+    backward reuses (LU where a system is not numerically positive definite).
 
     Args:
         coef_x: ``A`` ``[B, k_x, d]``; coef_y: ``Bc`` ``[B, k_y, d]``; mask: ``D`` ``[B, k_y, k_x]``.
@@ -58,8 +136,7 @@ def solve_rowwise(coef_x: torch.Tensor, coef_y: torch.Tensor, mask: torch.Tensor
         raise ValueError(f"descriptor counts differ: {coef_x.shape[-1]} on X, {coef_y.shape[-1]} on Y")
     AAt = coef_x @ coef_x.transpose(-1, -2)  # [B, k_x, k_x]
     rhs = coef_y @ coef_x.transpose(-1, -2)  # [B, k_y, k_x]: row i is A b_i
-    lhs = AAt[:, None, :, :] + torch.diag_embed(lam * mask)  # [B, k_y, k_x, k_x]
-    return torch.linalg.solve(lhs, rhs.unsqueeze(-1)).squeeze(-1)
+    return _RowwiseSolve.apply(AAt, rhs, lam * mask)
 
 
 def _commutator_normal(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
@@ -67,6 +144,16 @@ def _commutator_normal(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
     kx, ky = X.shape[-1], Y.shape[-1]
     L = torch.kron(torch.eye(ky, dtype=X.dtype, device=X.device), X.T.contiguous()) - torch.kron(Y.contiguous(), torch.eye(kx, dtype=X.dtype, device=X.device))
     return L.T @ L
+
+
+def _effective_descriptors(*coefs: torch.Tensor) -> float:
+    """Effective number of independent descriptors ``(tr G)² / ‖G‖²`` of ``G = AᵀA`` (constant mode excluded)."""
+    vals = []
+    for A in coefs:
+        G = A[1:].T @ A[1:]
+        den = float((G**2).sum())
+        vals.append(float(torch.trace(G)) ** 2 / den if den > 0 else 1.0)
+    return sum(vals) / len(vals)
 
 
 def _operator_scale(ops: tuple[torch.Tensor, torch.Tensor]) -> float:
@@ -115,10 +202,14 @@ def solve_fmap(
     kx, ky = coef_x.shape[1], coef_y.shape[1]
     terms = [(w, ops) for w, ops in ((w_dcomm, dcomm_ops), (w_orient, orient_ops)) if w > 0 and ops is not None]
     if normalize_weights:
-        # Hessian of the descriptor term is I ⊗ AAᵀ: mean diagonal ‖A‖²/k_x; of the mask term, mean(D).
-        w_desc = w_desc / max(float((coef_x**2).sum()) / (coef_x.shape[0] * kx), 1e-300)
+        # Each weight is divided by the mean diagonal of its term's Hessian (curvature per entry of
+        # C): I ⊗ AAᵀ for descriptors (constant mode left out, it carries no information), D for
+        # the mask. Descriptor-driven terms are then multiplied by the effective number of
+        # independent descriptors, so adding redundant descriptors does not shift the balance.
+        p_eff = _effective_descriptors(coef_x[0], coef_y[0])
+        w_desc = w_desc * p_eff / max(float((coef_x[:, 1:] ** 2).sum()) / (coef_x.shape[0] * kx), 1e-300)
         w_lap = w_lap / max(float(D.mean()), 1e-300)
-        terms = [(w / _operator_scale(ops), ops) for w, ops in terms]
+        terms = [(w * p_eff / _operator_scale(ops), ops) for w, ops in terms]
     if not terms:
         C = solve_rowwise(coef_x, coef_y, D, w_lap / max(w_desc, 1e-300))
         return C if batched else C[0]

@@ -1,0 +1,215 @@
+"""Laplace–Beltrami eigenbases: known spectra, orthonormality, residuals, invariances, options."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+from torchfmap import Shape, compute_basis, laplacian_and_mass, load_shape
+from torchfmap.eigensolver import eigsh_smallest, relative_residuals
+
+# Unit sphere: λ = l(l+1) with multiplicity 2l+1; l = 0..4 gives exactly 25 eigenvalues.
+SPHERE_25 = np.concatenate([np.full(2 * l + 1, l * (l + 1.0)) for l in range(5)])
+
+
+def strip(R=None, nx=48, ny=16, L=3.0, w=1.0):
+    """A flat ``L × w`` rectangle, or the same rectangle bent isometrically around a cylinder of radius R."""
+    x, y = np.meshgrid(np.linspace(0, L, nx + 1), np.linspace(0, w, ny + 1), indexing="ij")
+    x, y = x.ravel(), y.ravel()
+    if R is None:
+        v = np.stack([x, y, np.zeros_like(x)], 1)
+    else:
+        v = np.stack([R * np.sin(x / R), y, R * (1 - np.cos(x / R))], 1)
+    idx = np.arange((nx + 1) * (ny + 1)).reshape(nx + 1, ny + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    return Shape(v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]), name="strip")
+
+
+def check_basis(shape, basis, *, laplacian="cotan", mass="lumped", ortho_tol=1e-10, res_tol=1e-8):
+    W, M = laplacian_and_mass(shape, laplacian=laplacian, mass=mass)
+    ev, phi = basis.evals.numpy(), basis.evecs.numpy()
+    Mm = sp.diags(M) if isinstance(M, np.ndarray) else M
+    gram = phi.T @ (Mm @ phi)
+    assert np.abs(gram - np.eye(basis.k)).max() <= ortho_tol
+    res = relative_residuals(W, M, ev, phi)
+    assert res.shape == (basis.k,)
+    assert res.max() <= res_tol, res
+    assert np.all(np.diff(ev) >= -1e-12 * abs(ev).max())
+    return W, M
+
+
+@pytest.fixture(scope="module")
+def sphere_spectra(make_icosphere):
+    out = {}
+    for sub in (3, 4):
+        s = make_icosphere(sub)
+        out[sub] = (s, compute_basis(s, 25, cache=False))
+    return out
+
+
+def test_sphere_spectrum_and_multiplicities(sphere_spectra):
+    errs = {}
+    for sub, (s, b) in sphere_spectra.items():
+        ev = b.evals.numpy()
+        assert abs(ev[0]) < 1e-10
+        errs[sub] = np.abs(ev[1:] - SPHERE_25[1:]) / SPHERE_25[1:]
+        # each cluster l holds 2l+1 values, well separated from the next
+        start = 0
+        for l in range(5):
+            cluster = ev[start : start + 2 * l + 1]
+            assert np.all(np.abs(cluster - l * (l + 1)) <= 0.05 * max(l * (l + 1), 1)), (sub, l, cluster)
+            start += 2 * l + 1
+    assert errs[3].max() < 0.04
+    assert errs[4].max() < 0.01
+    # second-order convergence: refining once divides the error by about 4
+    assert errs[4].max() < 0.5 * errs[3].max()
+    assert np.median(errs[4]) < 0.5 * np.median(errs[3])
+
+
+def test_sphere_orthonormality_and_residuals(sphere_spectra):
+    for s, b in sphere_spectra.values():
+        assert b.evals.dtype == torch.float64 and b.evecs.shape == (s.n_verts, 25) and b.mass.shape == (s.n_verts,)
+        check_basis(s, b)
+        assert float(b.mass.sum()) == pytest.approx(s.area(), rel=1e-12)
+        # first eigenvector is constant: 1/sqrt(area)
+        np.testing.assert_allclose(np.abs(b.evecs[:, 0].numpy()), 1 / np.sqrt(s.area()), rtol=1e-8)
+
+
+def test_rigid_motion_invariance(make_bumpy_sphere, make_rigid):
+    s = make_bumpy_sphere(3)  # 642 vertices: the sparse shift-invert path
+    R, t = make_rigid(3)
+    moved = Shape(s.verts @ R.T + t, s.faces)
+    b0 = compute_basis(s, 30, cache=False)
+    b1 = compute_basis(moved, 30, cache=False)
+    check_basis(s, b0)
+    check_basis(moved, b1)
+    e0, e1 = b0.evals.numpy(), b1.evals.numpy()
+    scale = e0[1:].min()
+    np.testing.assert_allclose(e1[1:], e0[1:], rtol=1e-8)
+    assert abs(e1[0] - e0[0]) <= 1e-8 * scale
+    # simple spectrum: eigenvectors agree up to sign
+    for i in range(1, 30):
+        a, b = b0.evecs[:, i].numpy(), b1.evecs[:, i].numpy()
+        assert min(np.abs(a - b).max(), np.abs(a + b).max()) < 1e-5 * np.abs(a).max()
+
+
+def test_isometric_bending_invariance():
+    flat = strip()
+    e_flat = compute_basis(flat, 20, cache=False).evals.numpy()
+    # Neumann rectangle 3 × 1: λ = (πm/3)² + (πn)²
+    ana = np.sort([(np.pi * m / 3.0) ** 2 + (np.pi * n) ** 2 for m in range(20) for n in range(8)])[:20]
+    assert (np.abs(e_flat[1:] - ana[1:]) / ana[1:]).max() < 0.03
+    for R in (1.5, 0.7):
+        bent = strip(R=R)
+        assert abs(bent.area() - flat.area()) < 0.01 * flat.area()
+        b = compute_basis(bent, 20, cache=False)
+        check_basis(bent, b)
+        e = b.evals.numpy()
+        assert abs(e[0]) < 1e-8 * e[1]
+        rel = np.abs(e[1:] - e_flat[1:]) / e_flat[1:]
+        assert rel.max() < 0.02, (R, rel.max())
+
+
+def test_dtype_float32(make_bumpy_sphere):
+    s = make_bumpy_sphere(2)
+    b64 = compute_basis(s, 12, cache=False)
+    b32 = compute_basis(s, 12, dtype=torch.float32, cache=False)
+    for name in ("evals", "evecs", "mass"):
+        x = getattr(b32, name)
+        assert x.dtype == torch.float32
+        torch.testing.assert_close(x, getattr(b64, name).to(torch.float32))
+    assert b64.to(torch.float32).evecs.dtype == torch.float32
+
+
+def test_truncate(make_bumpy_sphere):
+    s = make_bumpy_sphere(2)
+    b = compute_basis(s, 20, cache=False)
+    t = b.truncate(8)
+    assert t.k == 8 and t.n == s.n_verts
+    assert torch.equal(t.evals, b.evals[:8]) and torch.equal(t.evecs, b.evecs[:, :8]) and torch.equal(t.mass, b.mass)
+    direct = compute_basis(s, 8, cache=False)
+    torch.testing.assert_close(t.evals, direct.evals)
+    with pytest.raises(ValueError, match="20 eigenpairs to 21"):
+        b.truncate(21)
+
+
+def test_project_reconstruct_round_trip(make_bumpy_sphere):
+    s = make_bumpy_sphere(2)
+    b = compute_basis(s, 15, cache=False)
+    a = torch.randn(15, 3, dtype=torch.float64)
+    torch.testing.assert_close(b.project(b.reconstruct(a)), a)
+    with pytest.raises(ValueError, match="vertices"):
+        b.project(torch.zeros(s.n_verts + 1))
+
+
+def test_fem_mass(make_bumpy_sphere):
+    s = make_bumpy_sphere(3)
+    b = compute_basis(s, 20, mass="fem", cache=False)
+    W, Mf = check_basis(s, b, mass="fem")
+    assert sp.issparse(Mf)
+    ref = sla.eigh(W.toarray(), Mf.toarray(), subset_by_index=[0, 19], eigvals_only=True)
+    np.testing.assert_allclose(b.evals.numpy()[1:], ref[1:], rtol=1e-9)
+    # stored mass is the lumped (row-sum) mass
+    np.testing.assert_allclose(b.mass.numpy(), np.asarray(Mf.sum(1)).ravel(), rtol=1e-12)
+    # consistent mass gives larger eigenvalues than lumped mass on the same mesh
+    lumped = compute_basis(s, 20, cache=False).evals.numpy()
+    assert np.all(b.evals.numpy()[1:] > lumped[1:])
+
+
+def test_fem_sphere_spectrum(sphere_spectra):
+    s, lumped = sphere_spectra[3]
+    b = compute_basis(s, 25, mass="fem", cache=False)
+    ev = b.evals.numpy()
+    assert np.abs(ev[1:] - SPHERE_25[1:]).max() / SPHERE_25[1:].max() < 0.05
+    # the exact sphere spectrum lies between the lumped and the consistent-mass approximations
+    assert np.median(ev[1:] - SPHERE_25[1:]) > 0 > np.median(lumped.evals.numpy()[1:] - SPHERE_25[1:])
+
+
+
+@pytest.mark.parametrize("mass, k", [("fem", 25), ("lumped", 50)])
+def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k):
+    s = make_icosphere(4)
+    W, M = laplacian_and_mass(s, mass=mass)
+    ev, _ = eigsh_smallest(W, M, k)
+    Mm = sp.diags(M) if isinstance(M, np.ndarray) else M
+    ref = spla.eigsh(W, k, Mm, sigma=-0.01)[0]
+    np.testing.assert_allclose(ev[1:], np.sort(ref)[1:], rtol=1e-8)
+
+
+def test_point_cloud_robust_basis(make_icosphere):
+    s = make_icosphere(3)
+    pc = Shape(s.verts, name="cloud")
+    b = compute_basis(pc, 16, laplacian="robust", cache=False)
+    W, M = check_basis(pc, b, laplacian="robust")
+    ev = b.evals.numpy()
+    assert abs(ev[0]) < 1e-8 * ev[1]
+    # a point sample of the unit sphere: roughly l(l+1)
+    np.testing.assert_allclose(ev[1:16], SPHERE_25[1:16], rtol=0.15)
+    # robust Laplacian on the mesh itself works too
+    bm = compute_basis(s, 16, laplacian="robust", cache=False)
+    check_basis(s, bm, laplacian="robust")
+
+
+def test_k_too_large_names_vertex_count(make_icosphere):
+    s = make_icosphere(1)  # 42 vertices
+    with pytest.raises(ValueError, match="42 vertices"):
+        compute_basis(s, 42, cache=False)
+    W, M = laplacian_and_mass(s)
+    with pytest.raises(ValueError, match="42 vertices"):
+        eigsh_smallest(W, M, 42)
+    with pytest.raises(ValueError, match="mass kind"):
+        compute_basis(s, 5, mass="nonsense", cache=False)
+
+
+def test_faust_matches_scipy(faust_dir):
+    s = load_shape(faust_dir / "off" / "tr_reg_000.off")
+    b = compute_basis(s, 50, cache=False)
+    W, M = check_basis(s, b)
+    ref, _ = spla.eigsh(W, 50, sp.diags(M), sigma=-0.01)
+    ref = np.sort(ref)
+    ev = b.evals.numpy()
+    np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-8)
+    assert abs(ev[0] - ref[0]) <= 1e-8 * ref[1]
