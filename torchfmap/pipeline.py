@@ -8,9 +8,10 @@ import numpy as np
 import torch
 
 from .descriptors import hks, wks
-from .fmap.convert import fmap_to_pointmap
+from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.refine import icp_refine, zoomout
 from .fmap.solve import descriptor_commutativity_operators, orientation_operators, solve_fmap
+from .sampling import farthest_point_sampling
 from .shape import Shape
 from .spectral import SpectralBasis, compute_basis
 
@@ -64,6 +65,7 @@ def match_shapes(
     w_orient: float = 0.0,
     mask: str = "resolvent",
     refine: str = "zoomout",
+    zoomout_samples: int | None = 1500,
     icp_iters: int = 10,
     cache: bool = True,
     verbose: bool = False,
@@ -81,6 +83,8 @@ def match_shapes(
             commutativity (``mask``: ``"difference"`` or ``"resolvent"``), descriptor commutativity,
             orientation preservation.
         refine: ``"zoomout"``, ``"icp"`` or ``"none"``.
+        zoomout_samples: run the intermediate ZoomOut iterations on this many farthest-point
+            samples per shape (``None``: all vertices; the last step is always full resolution).
         verbose: print each step and its time.
 
     Returns:
@@ -119,12 +123,18 @@ def match_shapes(
                    w_dcomm=w_dcomm, dcomm_ops=dcomm, w_orient=w_orient, orient_ops=orient)
     t = tick("solve", t)
     if refine == "zoomout":
-        C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_final, step, return_p2p=True)
+        samples = None
+        if zoomout_samples is not None and zoomout_samples < min(X.n_verts, Y.n_verts):
+            samples = (torch.as_tensor(farthest_point_sampling(X.verts, zoomout_samples)),
+                       torch.as_tensor(farthest_point_sampling(Y.verts, zoomout_samples)))
+        C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_final, step, samples=samples, return_p2p=True)
     elif refine == "icp":
         C = icp_refine(C, bx0.evecs, by0.evecs, icp_iters)
-        p2p = fmap_to_pointmap(C, bx0.evecs, by0.evecs)
+        p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
     elif refine == "none":
-        p2p = fmap_to_pointmap(C, bx0.evecs, by0.evecs)
+        # The adjoint conversion is far more accurate for the non-orthogonal maps of a descriptor
+        # solve (3.5 vs 13 on FAUST_r 000→004).
+        p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
     else:
         raise ValueError(f"unknown refinement {refine!r} (expected 'zoomout', 'icp' or 'none')")
     tick("refine", t)

@@ -84,7 +84,8 @@ def pointmap_to_fmap(p2p_yx: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch
         raise ValueError(f"point map has {p2p_yx.shape[0]} entries but Y has {evecs_y.shape[0]} vertices")
     pulled = evecs_x[p2p_yx]
     if mass_y is None:
-        return torch.linalg.lstsq(evecs_y, pulled).solution
+        # Normal equations: Φᵀ Φ is small (k × k) and well conditioned on a sample of a basis.
+        return torch.linalg.solve(evecs_y.T @ evecs_y, evecs_y.T @ pulled)
     return evecs_y.T @ (mass_y[:, None] * pulled)
 
 

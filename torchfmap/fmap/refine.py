@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from .convert import fmap_to_pointmap, pointmap_to_fmap
+from .convert import adjoint_fmap_to_pointmap, fmap_to_pointmap, pointmap_to_fmap
 
 __all__ = ["icp_refine", "zoomout"]
 
@@ -39,6 +39,8 @@ def zoomout(
     k_final: int | None = None,
     step: int = 1,
     *,
+    adjoint: bool = True,
+    samples: tuple[torch.Tensor, torch.Tensor] | None = None,
     return_p2p: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """ZoomOut (Melzi et al. 2019): grow ``C`` from its size to ``k_final`` by ``step``, alternating
@@ -48,7 +50,13 @@ def zoomout(
         C_xy: ``[k0_y, k0_x]`` initial map; evecs_x ``[n_x, K_x]``; evecs_y ``[n_y, K_y]``; mass_y ``[n_y]``.
         k_final: final size (default ``min(K_x, K_y)``); both sides grow together from their start.
         step: eigenfunctions added per iteration.
-        return_p2p: also return the final ``p2p_yx`` ``[n_y]``.
+        adjoint: extract point maps with :func:`adjoint_fmap_to_pointmap` (robust to the
+            non-orthogonal maps a descriptor solve gives) instead of :func:`fmap_to_pointmap`.
+        samples: ``(idx_x, idx_y)`` vertex subsets on which the intermediate iterations run
+            (sampled ZoomOut: the nearest-neighbour cost drops by ``n_x n_y / (s_x s_y)``; the
+            projection then uses the least-squares pseudo-inverse of ``Φ_y`` on the samples). The
+            final map is always extracted at full resolution.
+        return_p2p: also return the final ``p2p_yx`` ``[n_y]`` (full resolution).
 
     Returns:
         ``C_xy`` ``[k_final, k_final]`` (and ``p2p_yx``).
@@ -57,15 +65,20 @@ def zoomout(
     k_final = kmax if k_final is None else k_final
     if k_final > kmax:
         raise ValueError(f"ZoomOut to k={k_final} needs that many basis functions; bases have {evecs_x.shape[1]} and {evecs_y.shape[1]}")
+    to_p2p = adjoint_fmap_to_pointmap if adjoint else fmap_to_pointmap
+    if samples is None:
+        phi_x, phi_y, m_y = evecs_x, evecs_y, mass_y
+    else:
+        phi_x, phi_y, m_y = evecs_x[samples[0]], evecs_y[samples[1]], None
     C = C_xy
     ky, kx = C.shape
-    while True:
-        p2p = fmap_to_pointmap(C, evecs_x, evecs_y)
-        if max(ky, kx) >= k_final:
-            break
+    while max(ky, kx) < k_final:
+        p2p = to_p2p(C, phi_x, phi_y)
         ky, kx = min(ky + step, k_final), min(kx + step, k_final)
-        C = pointmap_to_fmap(p2p, evecs_x[:, :kx], evecs_y[:, :ky], mass_y)
-    if C.shape != (k_final, k_final):
+        C = pointmap_to_fmap(p2p, phi_x[:, :kx], phi_y[:, :ky], m_y)
+    p2p = to_p2p(C, evecs_x, evecs_y)
+    if samples is not None:
+        # One full-resolution projection and extraction removes the sampling's aliasing.
         C = pointmap_to_fmap(p2p, evecs_x[:, :k_final], evecs_y[:, :k_final], mass_y)
-        p2p = fmap_to_pointmap(C, evecs_x, evecs_y)
+        p2p = to_p2p(C, evecs_x, evecs_y)
     return (C, p2p) if return_p2p else C

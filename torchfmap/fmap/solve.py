@@ -140,10 +140,17 @@ def solve_rowwise(coef_x: torch.Tensor, coef_y: torch.Tensor, mask: torch.Tensor
 
 
 def _commutator_normal(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
-    """``LᵀL`` for ``vec_r(C X − Y C) = L vec_r(C)`` (row-major vec); X ``[k_x,k_x]``, Y ``[k_y,k_y]``."""
-    kx, ky = X.shape[-1], Y.shape[-1]
-    L = torch.kron(torch.eye(ky, dtype=X.dtype, device=X.device), X.T.contiguous()) - torch.kron(Y.contiguous(), torch.eye(kx, dtype=X.dtype, device=X.device))
-    return L.T @ L
+    """``Σ_f L_fᵀL_f`` for ``vec_r(C X_f − Y_f C) = L_f vec_r(C)`` (row-major vec of ``C`` ``[k_y, k_x]``).
+
+    X ``[F, k_x, k_x]``, Y ``[F, k_y, k_y]``. With ``L = I⊗Xᵀ − Y⊗I``:
+    ``LᵀL = I⊗XXᵀ + YᵀY⊗I − Y⊗X − Yᵀ⊗Xᵀ``, summed over f without forming any ``L``.
+    """
+    F, kx, ky = X.shape[0], X.shape[-1], Y.shape[-1]
+    eye_x = torch.eye(kx, dtype=X.dtype, device=X.device)
+    eye_y = torch.eye(ky, dtype=X.dtype, device=X.device)
+    H = torch.kron(eye_y, (X @ X.transpose(-1, -2)).sum(0)) + torch.kron((Y.transpose(-1, -2) @ Y).sum(0), eye_x)
+    cross = torch.einsum("fij,fkl->ikjl", Y, X) + torch.einsum("fji,flk->ikjl", Y, X)
+    return H - cross.reshape(ky * kx, ky * kx)
 
 
 def _effective_descriptors(*coefs: torch.Tensor) -> float:
@@ -220,8 +227,7 @@ def solve_fmap(
     H = w_desc * torch.kron(eye_y, A @ A.T) + w_lap * torch.diag(D[0].reshape(-1))
     g = w_desc * (Bc @ A.T).reshape(-1)
     for w, (Ox, Oy) in terms:
-        for f in range(Ox.shape[0]):
-            H = H + w * _commutator_normal(Ox[f], Oy[f])
+        H = H + w * _commutator_normal(Ox, Oy)
     C = torch.linalg.solve(H, g).reshape(ky, kx)
     return C[None] if batched else C
 
