@@ -17,8 +17,9 @@ def knn(
     Args:
         query: ``[q, d]``; ref: ``[r, d]``; k: neighbours per query; chunk: queries per block
             (memory ``chunk × r``).
-        dtype: precision of the search (default float32, twice as fast as float64 and exact up to
-            ties closer than ~1e-6 of the embedding scale); ``None`` keeps the input's.
+        dtype: precision of the candidate search (default float32, twice as fast as float64);
+            the best ``k + 4`` candidates are then re-ranked in the inputs' precision, so results
+            are exact up to ties. ``None`` searches in the inputs' precision directly.
 
     Returns:
         ``dist`` ``[q, k]`` (Euclidean) and ``idx`` ``[q, k]`` (int64 rows of ``ref``). With ``k=1``
@@ -26,18 +27,22 @@ def knn(
     """
     if query.shape[-1] != ref.shape[-1]:
         raise ValueError(f"query has dimension {query.shape[-1]} but reference has {ref.shape[-1]}")
-    if dtype is not None:
-        query, ref = query.to(dtype), ref.to(dtype)
-    ref_sq = (ref * ref).sum(-1)
+    search_q, search_r = (query, ref) if dtype is None else (query.to(dtype), ref.to(dtype))
+    rerank = dtype is not None and dtype != query.dtype
+    n_cand = min(k + 4, ref.shape[0]) if rerank else k
+    ref_sq = (search_r * search_r).sum(-1)
     dists, idxs = [], []
     for s in range(0, query.shape[0], chunk):
-        q = query[s : s + chunk]
-        d2 = ref_sq[None, :] - 2.0 * (q @ ref.T)  # |q|² is constant per row: not needed for argmin
-        if k == 1:
-            val, idx = d2.min(-1, keepdim=True)
+        q = search_q[s : s + chunk]
+        d2 = ref_sq[None, :] - 2.0 * (q @ search_r.T)  # |q|² is constant per row: not needed to rank
+        idx = d2.argmin(-1, keepdim=True) if n_cand == 1 else torch.topk(d2, n_cand, dim=-1, largest=False).indices
+        if rerank:
+            exact = ((query[s : s + chunk, None, :] - ref[idx]) ** 2).sum(-1)
+            val, order = torch.topk(exact, k, dim=-1, largest=False)
+            idx = torch.gather(idx, 1, order)
         else:
-            val, idx = torch.topk(d2, k, dim=-1, largest=False)
-        dists.append((val + (q * q).sum(-1, keepdim=True)).clamp_min(0).sqrt())
+            val = torch.gather(d2, 1, idx) + (q * q).sum(-1, keepdim=True)
+        dists.append(val.clamp_min(0).sqrt())
         idxs.append(idx)
     dist, idx = torch.cat(dists), torch.cat(idxs)
     return (dist[:, 0], idx[:, 0]) if k == 1 else (dist, idx)

@@ -1,0 +1,135 @@
+"""The classical pipeline: solves, conversions, refinement, transfer, evaluation."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import torchfmap as tfm
+from torchfmap.data.synthetic import articulated_body
+from torchfmap.eval import evaluate_pairs, pck_curve
+from torchfmap.fmap import (
+    adjoint_fmap_to_pointmap, compose, fmap_to_pointmap, icp_refine, invert, knn, pointmap_to_fmap,
+    shape_difference_area, solve_fmap, transfer_function, transfer_labels, transfer_labels_p2p, zoomout,
+)
+from torchfmap.pipeline import match_shapes
+
+
+def _rotation(seed: int) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+@pytest.fixture(scope="module")
+def body():
+    return articulated_body(resolution=1)
+
+
+def _permuted_rotated(shape, seed=0):
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(shape.n_verts)  # new vertex j is old vertex perm[j]
+    inv = np.argsort(perm)
+    verts = shape.verts[perm] @ _rotation(seed).T * 1.7 + np.array([0.3, -2.0, 1.0])
+    return tfm.Shape(verts, inv[shape.faces]), inv
+
+
+def test_knn_matches_brute_force():
+    g = torch.Generator().manual_seed(0)
+    q, r = torch.randn(500, 60, generator=g, dtype=torch.float64), torch.randn(700, 60, generator=g, dtype=torch.float64)
+    d, i = knn(q, r, chunk=128, dtype=None)
+    ref = torch.cdist(q, r)
+    assert torch.equal(i, ref.argmin(1))
+    assert torch.allclose(d, ref.min(1).values)
+    d3, i3 = knn(q, r, k=3)
+    assert torch.equal(i3[:, 0], ref.argmin(1)) and i3.shape == (500, 3)
+
+
+def test_permutation_and_rotation_recovered_exactly(body):
+    moved, inv = _permuted_rotated(body)
+    res = match_shapes(body, moved, k_init=20, k_final=60, cache=False)
+    assert res.p2p.shape == (body.n_verts,)
+    assert (res.p2p == inv).mean() == 1.0
+
+
+def test_identity_roundtrip_fmap_pointmap(body):
+    b = tfm.compute_basis(body, 30, cache=False)
+    p2p = torch.arange(body.n_verts)
+    C = pointmap_to_fmap(p2p, b.evecs, b.evecs, b.mass)
+    assert torch.allclose(C, torch.eye(30, dtype=C.dtype), atol=1e-10)
+    assert torch.equal(fmap_to_pointmap(C, b.evecs, b.evecs), p2p)
+    assert torch.equal(adjoint_fmap_to_pointmap(C, b.evecs, b.evecs), p2p)
+    # unweighted pseudo-inverse path agrees for an exact permutation
+    assert torch.allclose(pointmap_to_fmap(p2p, b.evecs, b.evecs), C, atol=1e-8)
+
+
+def test_solve_identical_descriptors_gives_identity(body):
+    b = tfm.compute_basis(body.normalized(), 20, cache=False)
+    F = tfm.wks(b.evals, b.evecs, 50)
+    A = b.project(F)
+    for kw in ({}, {"mask": "difference"}, {"w_dcomm": 0.1, "dcomm_ops": (torch.einsum("nk,nd,nl->dkl", b.evecs, b.mass[:, None] * F[:, ::10], b.evecs),) * 2}):
+        C = solve_fmap(A, A, b.evals, b.evals, **kw)
+        assert torch.allclose(C, torch.eye(20, dtype=C.dtype), atol=1e-6), kw
+
+
+def test_solve_rectangular_and_batched(body):
+    b = tfm.compute_basis(body, 30, cache=False)
+    F = tfm.hks(b.evals, b.evecs, 40)
+    ax, ay = b.truncate(30).project(F), b.truncate(20).project(F)
+    C = solve_fmap(ax, ay, b.evals, b.evals[:20])
+    assert C.shape == (20, 30)
+    Cb = solve_fmap(torch.stack([ax, ax]), torch.stack([ay, ay]), torch.stack([b.evals] * 2), torch.stack([b.evals[:20]] * 2))
+    assert Cb.shape == (2, 20, 30) and torch.allclose(Cb[1], C)
+
+
+def test_icp_recovers_rotation_in_spectral_domain(body):
+    b = tfm.compute_basis(body, 12, cache=False)
+    # A perturbed identity: ICP must snap back to the exact (orthogonal) identity map.
+    C0 = torch.eye(12, dtype=torch.float64) + 0.05 * torch.randn(12, 12, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    C = icp_refine(C0, b.evecs, b.evecs)
+    assert torch.allclose(C, torch.eye(12, dtype=C.dtype), atol=1e-6)
+    assert (fmap_to_pointmap(C, b.evecs, b.evecs) == torch.arange(body.n_verts)).float().mean() > 0.99
+
+
+def test_zoomout_exact_on_isometric_copy(body):
+    moved, inv = _permuted_rotated(body, seed=3)
+    X, Y = moved.normalized(), body.normalized()
+    bx, by = tfm.compute_basis(X, 60, cache=False), tfm.compute_basis(Y, 60, cache=False)
+    C0 = pointmap_to_fmap(torch.as_tensor(inv), bx.evecs[:, :10], by.evecs[:, :10], by.mass)
+    C, p2p = zoomout(C0, bx.evecs, by.evecs, by.mass, 60, 5, return_p2p=True)
+    assert C.shape == (60, 60)
+    assert (p2p.numpy() == inv).mean() == 1.0
+
+
+def test_algebra_and_transfer(body):
+    b = tfm.compute_basis(body, 40, cache=False)
+    eye = torch.eye(40, dtype=torch.float64)
+    assert torch.allclose(compose(eye, eye), eye) and torch.allclose(invert(eye), eye)
+    assert torch.allclose(shape_difference_area(eye), eye)
+    f = b.evecs[:, :10] @ torch.randn(10, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(transfer_function(f, eye, b, b), f, atol=1e-10)
+    labels = torch.as_tensor((body.verts[:, 2] > np.median(body.verts[:, 2])).astype(np.int64))
+    out = transfer_labels(labels, eye, b, b)
+    assert (out == labels).float().mean() > 0.9  # band-limited indicators blur only near the cut
+    assert torch.equal(transfer_labels_p2p(labels, torch.arange(body.n_verts)), labels)
+    with pytest.raises(ValueError, match="compose"):
+        compose(torch.zeros(5, 4), torch.zeros(3, 6))
+
+
+def test_evaluation_zero_for_ground_truth_and_pck(body):
+    moved, inv = _permuted_rotated(body, seed=5)
+    corr_src = np.arange(body.n_verts)
+    errs = evaluate_pairs({0: (moved, None)}, [(0, inv, corr_src, inv), (0, np.roll(inv, 7), corr_src, inv)])
+    assert errs[0].max() == 0.0 and errs[1].mean() > 0.01
+    t, acc = pck_curve([errs[1]])
+    assert acc[0] <= acc[-1] and np.all(np.diff(acc) >= 0)
+
+
+def test_zoomout_does_not_increase_error_on_faust_pair(faust_dir):
+    a, b = "tr_reg_000", "tr_reg_001"
+    sa, sb = tfm.load_shape(faust_dir / "off" / f"{a}.off"), tfm.load_shape(faust_dir / "off" / f"{b}.off")
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    init = match_shapes(sa, sb, refine="none")
+    zo = match_shapes(sa, sb)
+    e0, e1 = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p, ca, cb)])[0].mean() for r in (init, zo))
+    assert e1 <= e0
+    assert e1 < 0.03  # a good pair: ZoomOut lands well under 3 (×100)
