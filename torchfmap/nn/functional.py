@@ -90,8 +90,13 @@ def soft_pointmap(
         log_p = logits
         for _ in range(sinkhorn_iters):
             log_p = log_p - torch.logsumexp(log_p, dim=-1, keepdim=True)
-            col = torch.logsumexp(log_p if mask_y is None else log_p.masked_fill(~mask_y[..., :, None], float("-inf")), dim=-2, keepdim=True)
-            log_p = log_p - col.clamp_min(-1e30) * 1.0
+            cols = log_p if mask_y is None else log_p.masked_fill(~mask_y[..., :, None], float("-inf"))
+            if mask_x is not None:
+                # A masked-out column of X is all −inf: its logsumexp would be −inf and its backward
+                # NaN (even behind the clamp). Its normaliser is irrelevant (−inf − c = −inf): use 0s.
+                cols = cols.masked_fill(~mask_x[..., None, :], 0.0)
+            # A masked-out column has logsumexp −inf; clamping keeps −inf − (−inf) from making NaNs.
+            log_p = log_p - torch.logsumexp(cols, dim=-2, keepdim=True).clamp_min(-1e30)
         P = torch.softmax(log_p, dim=-1)
     else:
         P = torch.softmax(logits, dim=-1)
