@@ -120,7 +120,7 @@ def soft_pointmap_apply(
     Rows of Y are processed ``chunk`` at a time and each chunk is recomputed in the backward pass
     (activation checkpointing), so forward and backward memory is ``O(chunk · n_x)`` instead of
     ``O(n_y · n_x)``: a 50k × 50k map fits in a few hundred MiB. Matches :func:`soft_pointmap` (no
-    Sinkhorn, no masks) to rounding.
+    Sinkhorn, no masks) to rounding. It takes no vertex masks: call it per shape, not on padded batches.
     """
     fy = torch.nn.functional.normalize(feat_y, dim=-1)
     fx = torch.nn.functional.normalize(feat_x, dim=-1)

@@ -98,5 +98,5 @@ class FMapLoss(torch.nn.Module):
             terms["lap"] = laplacian_commutativity_loss(C_xy, evals_x, evals_y) + laplacian_commutativity_loss(C_yx, evals_y, evals_x)
         if w["couple"] and C_soft_xy is not None:
             terms["couple"] = coupling_loss(C_xy, C_soft_xy) + (coupling_loss(C_yx, C_soft_yx) if C_soft_yx is not None else 0.0)
-        total = sum(w[k] * v for k, v in terms.items())
+        total = sum((w[k] * v for k, v in terms.items()), C_xy.new_zeros(()))
         return total, {k: v.detach() for k, v in terms.items()}
