@@ -1,0 +1,164 @@
+"""Training: data module, Lightning module, train.py (smoke, checkpoint reload, resume, CPU DDP)
+and matching with a model. Everything runs on tiny synthetic shapes (configs/smoke.yaml)."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchfmap.training.datamodule import PairDataModule, collate_pair, random_rotation
+from torchfmap.training.module import FMapModule
+from torchfmap.training.run import apply_overrides, fit, load_config
+
+warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*resuming from a checkpoint that ended before the epoch ended.*")
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "configs" / "smoke.yaml"
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch) -> Path:
+    d = tmp_path / "cache"
+    d.mkdir()
+    monkeypatch.setenv("TORCHFMAP_CACHE", str(d))
+    return d
+
+
+def smoke_config(*overrides: str) -> dict:
+    return apply_overrides(load_config(SMOKE), list(overrides))
+
+
+def logged(summary: dict, key: str = "train/loss") -> list[tuple[int, float]]:
+    with open(Path(summary["log_dir"]) / "metrics.csv") as fh:
+        return [(int(r["step"]), float(r[key])) for r in csv.DictReader(fh) if r.get(key)]
+
+
+def smoke_datamodule(**kw) -> PairDataModule:
+    cfg = load_config(SMOKE)["data"]
+    cfg.update(kw)
+    return PairDataModule(**cfg)
+
+
+# ------------------------------------------------------------------------------------ data module
+def test_datamodule_items_and_cache(cache):
+    dm = smoke_datamodule()
+    dm.prepare_data()
+    prepared = sorted(p.name for p in cache.glob("*.npz"))
+    assert sum(n.startswith("trainprep-") for n in prepared) == 6
+    dm.prepare_data()  # resuming: nothing recomputed, nothing new
+    assert sorted(p.name for p in cache.glob("*.npz")) == prepared
+    dm.setup("fit")
+    assert len(dm.train_names) == 4 and len(dm.val_pairs) == 2
+    assert not set(dm.train_names) & set(dm.val_names)
+    rec = dm.store[dm.train_names[0]]
+    area = torch.as_tensor(rec["mass"], dtype=torch.float64).sum()
+    assert abs(float(area) - 1.0) < 1e-3  # unit area
+    assert float(rec["verts"].double().mul(rec["mass"].double()[:, None]).sum(0).norm()) < 1e-3  # centred
+    batch = collate_pair([dm.train_dataset()[0]])
+    x = batch["x"]
+    assert x["feat"].shape == (1, x["verts"].shape[1], 3)
+    assert x["evecs"].shape[0] == 1 and x["mass"].shape[0] == 1
+    assert x["gradX"].layout == torch.sparse_csr and x["gradX"] is rec["gradX"]  # passed through untouched
+    v = next(iter(dm.val_dataloader()))
+    assert v["y"]["corr"].shape == v["x"]["corr"].shape and v["x"]["corr"].shape[0] <= 200
+
+
+def test_random_rotation_is_a_rotation():
+    for mode in ("up", "so3"):
+        R = random_rotation(mode, up_axis=1)
+        assert torch.allclose(R @ R.T, torch.eye(3, dtype=R.dtype), atol=1e-12)
+        assert abs(float(torch.det(R)) - 1.0) < 1e-12
+    R = random_rotation("up", up_axis=1)
+    assert torch.allclose(R[:, 1], torch.tensor([0.0, 1.0, 0.0], dtype=R.dtype))
+
+
+def test_wks_input_datamodule(cache):
+    dm = smoke_datamodule(input="xyz+wks", n_wks=16)
+    dm.prepare_data()
+    dm.setup("fit")
+    item = dm.train_dataset()[0]
+    assert item["x"]["feat"].shape[1] == 3 + 16 and torch.isfinite(item["x"]["feat"]).all()
+
+
+# ------------------------------------------------------------------------------------------ module
+def test_nan_loss_skips_step(cache, monkeypatch):
+    m = FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8)
+    monkeypatch.setattr(m, "compute_loss", lambda batch: (torch.tensor(float("nan")), {}))
+    assert m.training_step({"x": {"name": "a"}, "y": {"name": "b"}}, 0) is None
+    assert m.n_skipped == 1
+
+
+def test_smoke_training_decreases_loss_and_reloads(cache, tmp_path):
+    # Overfit one pair (both directions), no sampling noise: the loss must fall steadily.
+    cfg = smoke_config("data.train={start: 0, stop: 2}", "model.n_soft=null", "trainer.max_steps=30")
+    out = tmp_path / "run"
+    s = fit(cfg, out=out, quiet=True)
+    losses = [v for _, v in logged(s)]
+    assert len(losses) >= 25 and all(np.isfinite(losses))
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses
+    assert np.isfinite(s["val_geo_err"]) and s["global_step"] == 30
+    assert (out / "last.ckpt").exists() and (out / "result.json").exists()
+    m = FMapModule.load_from_checkpoint(out / "last.ckpt", map_location="cpu", weights_only=False)
+    trained = s["module"].state_dict()
+    for k, v in m.state_dict().items():
+        assert torch.equal(v, trained[k]), k
+    assert m.hparams.k == cfg["model"]["k"] and m.hparams.k_eig == cfg["data"]["k_eig"]
+
+
+def test_resume_continues_from_its_step(cache, tmp_path):
+    out = tmp_path / "run"
+    first = fit(smoke_config("trainer.max_steps=6", "trainer.val_check_interval=3"), out=out, quiet=True)
+    assert first["global_step"] == 6
+    second = fit(smoke_config("trainer.max_steps=10", "trainer.val_check_interval=3"), out=out, resume="auto", quiet=True)
+    assert second["start_step"] == 6
+    assert second["global_step"] == 10
+    steps = [st for st, _ in logged(second)]
+    assert steps and min(steps) >= 6
+
+
+@pytest.mark.ddp
+def test_ddp_cpu_two_processes(cache, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, str(REPO / "train.py"), "--config", str(SMOKE), "--out", str(out), "--max-steps", "4",
+           "--set", "trainer.devices=2", "trainer.strategy={name: ddp, process_group_backend: gloo}",
+           "trainer.val_check_interval=3", "validate_before=false"]  # last step not validated: a final validate on both ranks
+    env = {**os.environ, "TORCHFMAP_CACHE": str(cache), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    assert res["global_step"] == 4 and np.isfinite(res["val_geo_err"])
+    assert (out / "last.ckpt").exists()
+    assert "final val/geo_err" in proc.stdout
+
+
+# ------------------------------------------------------------------------------------ matching
+def test_match_with_model_returns_valid_map(cache):
+    from torchfmap.data.synthetic import articulated_body, remesh_variant
+    from torchfmap.learned import load_model, match_with_model
+
+    torch.manual_seed(0)
+    model = FMapModule(k_eig=24, width=16, n_blocks=2, out_channels=32, k=12, n_soft=200).eval()
+    src = articulated_body(resolution=1, seed=3, name="src")
+    tgt, _ = remesh_variant(articulated_body(resolution=1, seed=4, name="tgt"), seed=1)
+    for kw in ({}, {"zoomout_to": 30}, {"finetune_steps": 2}):
+        res = match_with_model(src, tgt, model, **kw)
+        assert res.p2p.shape == (src.n_verts,) and res.p2p.dtype.kind == "i"
+        assert res.p2p.min() >= 0 and res.p2p.max() < tgt.n_verts
+        k = kw.get("zoomout_to", 12)
+        assert tuple(res.fmap.shape) == (k, k) and torch.isfinite(res.fmap).all()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    match_with_model(src, tgt, model, finetune_steps=2)
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())  # fine-tuning works on a copy
+    if not (Path(__import__("torchfmap").__file__).parent / "pretrained" / "faust_r.ckpt").exists():
+        with pytest.raises(FileNotFoundError, match="no pretrained model"):
+            load_model("pretrained")

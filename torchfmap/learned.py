@@ -1,0 +1,176 @@
+"""Matching with a trained network (see ``train.py`` and :mod:`torchfmap.training`).
+
+    model = load_model("runs/faust_r/last.ckpt")        # or "pretrained" when the build ships one
+    res = match_with_model(source, target, model, zoomout_to=100)
+    res.p2p                                              # [n_source]: target vertex of each source vertex
+
+As in :func:`torchfmap.pipeline.match_shapes`, X = target and Y = source, so ``res.p2p`` is
+``p2p_yx`` and ``res.fmap`` is ``C_xy`` (target functions to source functions). Both shapes are
+centred and scaled to unit area first, exactly as in training.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .fmap.convert import fmap_to_pointmap
+from .fmap.refine import zoomout
+from .gradients import diffusion_operators
+from .pipeline import MatchResult
+from .shape import Shape
+from .spectral import compute_basis
+
+__all__ = ["load_model", "match_with_model", "PRETRAINED_DIR"]
+
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+_PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt"}
+_LOADED: dict[tuple[str, float], Any] = {}
+
+
+def load_model(name_or_path: Any, map_location: str | torch.device = "cpu"):
+    """A trained :class:`~torchfmap.training.FMapModule` in eval mode.
+
+    Args:
+        name_or_path: ``"pretrained"`` (the model shipped in ``torchfmap/pretrained/faust_r.ckpt``,
+            if this build has one), a checkpoint path written by ``train.py``, or a module (returned as is).
+        map_location: device to load the weights on.
+
+    Raises:
+        FileNotFoundError: no such checkpoint, or no shipped model in this build.
+    """
+    from .training.module import FMapModule
+
+    if isinstance(name_or_path, torch.nn.Module):
+        return name_or_path
+    name = os.fspath(name_or_path)
+    if name in _PRETRAINED:
+        path = PRETRAINED_DIR / _PRETRAINED[name]
+        if not path.exists():
+            raise FileNotFoundError(
+                f"no pretrained model is shipped in this build ({path} is absent); train one with "
+                "'python train.py --config configs/faust_r.yaml' and pass its checkpoint path (e.g. runs/faust_r/last.ckpt)"
+            )
+    else:
+        path = Path(name)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such model checkpoint (expected 'pretrained' or a .ckpt path from train.py)")
+        if path.is_dir():
+            for cand in ("last.ckpt",):
+                if (path / cand).exists():
+                    path = path / cand
+                    break
+            else:
+                raise FileNotFoundError(f"{path}: is a directory without last.ckpt")
+    key = (str(path.resolve()), path.stat().st_mtime)
+    model = _LOADED.get(key)
+    if model is None:
+        model = FMapModule.load_from_checkpoint(str(path), map_location=map_location, weights_only=False)
+        model.eval()
+        _LOADED.clear()  # keep one model in memory
+        _LOADED[key] = model
+    return model
+
+
+def _features(net_module, side: dict) -> torch.Tensor:
+    with torch.no_grad():
+        return net_module.features(side)
+
+
+def match_with_model(
+    source: Shape,
+    target: Shape,
+    model: Any,
+    k: int | None = None,
+    zoomout_to: int | None = None,
+    finetune_steps: int = 0,
+    *,
+    finetune_lr: float | None = None,
+    zoomout_step: int = 1,
+    cache: bool = True,
+    verbose: bool = False,
+) -> MatchResult:
+    """Point map from ``source`` to ``target`` with a trained network.
+
+    Args:
+        source, target: meshes (point clouds work too if the model was trained on them).
+        model: a :class:`~torchfmap.training.FMapModule` or anything :func:`load_model` accepts.
+        k: functional-map size (default: the model's ``k``; at most its ``k_eig``).
+        zoomout_to: refine with ZoomOut up to this size (``None``: no refinement).
+        finetune_steps: per-pair test-time fine-tuning: this many Adam steps of the unsupervised
+            training loss on this pair, on a copy of the network (the model is left untouched).
+        finetune_lr: learning rate of the fine-tuning (default: the model's ``lr``).
+        zoomout_step: ZoomOut step.
+        cache: use the disk cache for the operators and bases.
+        verbose: print each step and its time.
+
+    Returns:
+        :class:`~torchfmap.pipeline.MatchResult`: ``p2p`` ``[n_source]`` target vertex of each
+        source vertex, ``fmap`` ``C_xy`` (X = target, Y = source), ``timings``.
+    """
+    from .training.datamodule import make_side
+
+    timings: dict[str, float] = {}
+
+    def tick(name: str, t0: float) -> float:
+        timings[name] = time.perf_counter() - t0
+        if verbose:
+            print(f"  {name:<12s} {timings[name]:7.3f} s")
+        return time.perf_counter()
+
+    t = time.perf_counter()
+    module = load_model(model)
+    hp = module.hparams
+    k = int(hp.k if k is None else k)
+    k_eig = int(hp.k_eig)
+    if k > k_eig:
+        raise ValueError(f"k={k} exceeds the model's k_eig={k_eig}")
+    for s in (source, target):
+        if max(k_eig, zoomout_to or 0) >= s.n_verts:
+            raise ValueError(f"{s._label()} has {s.n_verts} vertices: too few for {max(k_eig, zoomout_to or 0)} eigenpairs")
+    t = tick("load model", t)
+    # X = target, Y = source: p2p_yx is then "for each source vertex, its target vertex".
+    X, Y = target.normalized(area=True, center=True), source.normalized(area=True, center=True)
+    param = next(module.parameters())
+    dtype, device = param.dtype, param.device
+    sides = []
+    for s in (X, Y):
+        ops = diffusion_operators(s, k_eig, cache=cache, dtype=dtype, device=device)
+        sides.append(make_side(s, ops, hp.input, int(hp.n_wks)))
+    x, y = sides
+    t = tick("operators", t)
+    net = module
+    if finetune_steps > 0:
+        import copy
+
+        net = copy.deepcopy(module)
+        net.train()
+        opt = torch.optim.Adam(net.parameters(), lr=float(finetune_lr if finetune_lr is not None else hp.lr))
+        batch = {"x": x, "y": y}
+        for _ in range(int(finetune_steps)):
+            loss, _ = net.compute_loss(batch)
+            if not torch.isfinite(loss):
+                break
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net.eval()
+        t = tick("finetune", t)
+    fx, fy = _features(net, x), _features(net, y)
+    t = tick("features", t)
+    with torch.no_grad():
+        C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
+    t = tick("fmap", t)
+    ev_x, ev_y, mass_y = x["evecs"][0], y["evecs"][0], y["mass"][0]
+    if zoomout_to:
+        if zoomout_to > k_eig:
+            bx, by = compute_basis(X, zoomout_to, cache=cache, dtype=dtype, device=device), compute_basis(Y, zoomout_to, cache=cache, dtype=dtype, device=device)
+            ev_x, ev_y, mass_y = bx.evecs, by.evecs, by.mass
+        C, p2p = zoomout(C, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, return_p2p=True)
+    else:
+        p2p = fmap_to_pointmap(C, ev_x[:, :k], ev_y[:, :k])
+    tick("refine" if zoomout_to else "pointmap", t)
+    return MatchResult(p2p=p2p.cpu().numpy(), fmap=C.detach(), timings=timings)

@@ -1,0 +1,506 @@
+"""Shape-pair data for unsupervised functional-map training (Lightning ``LightningDataModule``).
+
+A dataset is a folder in the standard layout (``off/`` + ``corres/``, see
+:mod:`torchfmap.data.datasets`) or the embedded synthetic family (``dataset: synthetic``), which is
+generated once, deterministically from its parameters, under ``cache_dir()/datasets/``.
+
+Every shape is centred and scaled to unit area (:meth:`Shape.normalized`) before anything is
+computed from it; its operators (:func:`~torchfmap.gradients.diffusion_operators`, ``k_eig``
+eigenpairs) and, when used as input, its WKS are computed once in ``prepare_data`` — in a pool of
+spawned worker processes when ``num_workers > 1`` — and stored in the disk cache
+(:mod:`torchfmap.cache`); shapes already prepared are skipped, so an interrupted run resumes.
+``setup`` loads them into memory. Ground truth indexes vertices and is unaffected by the
+normalisation; the centre and scale used are kept per shape (``norm_center``, ``norm_scale``:
+``normalised = (original − center) / scale``).
+
+Items are pairs ``{"x": side, "y": side}`` where a side is a dict of tensors of one shape:
+``feat`` (network input), ``verts``, ``mass``, ``evals``, ``evecs``, ``gradX``, ``gradY``
+(sparse CSR) and, for validation, ``faces`` and ``corr`` (ground-truth rows); plus ``name``.
+Batches hold one pair (:func:`collate_pair`): dense per-vertex tensors get a leading batch
+dimension of 1, sparse operators are passed through untouched.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import random
+import shutil
+import warnings
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from ..cache import cache_dir, cache_key, load_entry, save_entry
+from ..data.datasets import ShapeDataset, faust_split, names_in_range
+from ..descriptors import wks
+from ..gradients import diffusion_operators
+from ..shape import Shape
+
+__all__ = [
+    "PairDataModule", "PairDataset", "collate_pair", "make_side", "input_features", "input_channels", "wks_features",
+    "prepare_shape", "synthetic_dataset_root", "resolve_names", "random_rotation",
+]
+
+_PREP_VERSION = 1
+_BATCHED = ("feat", "verts", "mass", "evals", "evecs")  # dense per-shape tensors that get a batch dim of 1
+INPUTS = ("xyz", "wks", "xyz+wks")
+
+
+# --------------------------------------------------------------------------------------- features
+def input_channels(kind: str, n_wks: int = 128) -> int:
+    """Number of input channels of ``kind`` (``"xyz"``, ``"wks"``, ``"xyz+wks"``)."""
+    if kind not in INPUTS:
+        raise ValueError(f"unknown input {kind!r} (expected one of {INPUTS})")
+    return {"xyz": 3, "wks": n_wks, "xyz+wks": 3 + n_wks}[kind]
+
+
+def wks_features(evals: torch.Tensor, evecs: torch.Tensor, mass: torch.Tensor, n_wks: int = 128) -> torch.Tensor:
+    """``[n, n_wks]`` WKS (float64 computation), each column scaled to unit M-norm."""
+    ev, vec, m = evals.double(), evecs.double(), mass.double()
+    d = wks(ev, vec, n_wks)
+    norm = torch.sqrt((m[:, None] * d**2).sum(0)).clamp_min(1e-30)
+    return (d / norm).to(evecs.dtype)
+
+
+def input_features(kind: str, xyz: torch.Tensor, wks_feat: torch.Tensor | None = None) -> torch.Tensor:
+    """Network input ``[n, C]`` from (possibly augmented) coordinates and precomputed WKS."""
+    if kind == "xyz":
+        return xyz
+    if wks_feat is None:
+        raise ValueError(f"input {kind!r} needs WKS features")
+    if kind == "wks":
+        return wks_feat
+    if kind == "xyz+wks":
+        return torch.cat([xyz, wks_feat.to(xyz.dtype)], -1)
+    raise ValueError(f"unknown input {kind!r} (expected one of {INPUTS})")
+
+
+def random_rotation(mode: str, up_axis: int = 2, generator: torch.Generator | None = None) -> torch.Tensor:
+    """A random ``[3, 3]`` rotation: ``"up"`` about the up axis (uniform angle), ``"so3"`` uniform
+    over SO(3), ``"none"`` the identity."""
+    if mode in (None, "none", False):
+        return torch.eye(3, dtype=torch.float64)
+    if mode == "up":
+        a = float(torch.rand((), generator=generator, dtype=torch.float64)) * 2 * math.pi
+        c, s = math.cos(a), math.sin(a)
+        i, j = [ax for ax in range(3) if ax != up_axis]
+        R = torch.eye(3, dtype=torch.float64)
+        R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+        return R
+    if mode == "so3":
+        q = torch.randn(4, generator=generator, dtype=torch.float64)
+        q = q / q.norm()
+        w, x, y, z = q.tolist()
+        return torch.tensor([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ], dtype=torch.float64)
+    raise ValueError(f"unknown rotation augmentation {mode!r} (expected 'none', 'up' or 'so3')")
+
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def _axis(a: int | str) -> int:
+    return _AXES[a] if isinstance(a, str) else int(a)
+
+
+# --------------------------------------------------------------------------------- precomputation
+def _prep_key(shape: Shape, k_eig: int, n_wks: int | None) -> str:
+    return cache_key("trainprep", shape.verts, shape.faces, {"k_eig": k_eig, "n_wks": n_wks, "version": _PREP_VERSION})
+
+
+def _normalise(shape: Shape) -> tuple[Shape, np.ndarray, float]:
+    """The unit-area, centred copy of ``shape`` and the ``(center, scale)`` it was made with."""
+    norm = shape.normalized(area=True, center=True)
+    scale = math.sqrt(shape.area())
+    center = (shape.verts - norm.verts * scale).mean(0)
+    return norm, center, scale
+
+
+def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None) -> str:
+    """Compute and cache everything training needs for the shape file ``path`` (idempotent).
+
+    Loads, normalises (unit area, centred), computes the operators and (if ``n_wks``) the WKS, and
+    writes a ``trainprep`` cache entry last, which marks the shape as done. Returns the path.
+    """
+    from ..shape import load_shape
+
+    shape = load_shape(path)
+    norm, center, scale = _normalise(shape)
+    key = _prep_key(norm, k_eig, n_wks)
+    if load_entry(key, directory) is not None:
+        return path
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        ops = diffusion_operators(norm, k_eig, cache=True, cache_dir=directory, dtype=torch.float64)
+    entry: dict[str, np.ndarray] = {"center": np.asarray(center), "scale": np.asarray(scale)}
+    if n_wks:
+        entry["wks"] = wks_features(ops.evals, ops.evecs, ops.mass, n_wks).numpy().astype(np.float32)
+    save_entry(key, entry, directory)
+    return path
+
+
+def _pool_init() -> None:
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
+
+
+def _prepare_star(args: tuple) -> str:
+    return prepare_shape(*args)
+
+
+def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None, progress: bool = True) -> None:
+    """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1)."""
+    from ..shape import load_shape
+    from tqdm.auto import tqdm
+
+    todo = []
+    for p in paths:
+        norm, _, _ = _normalise(load_shape(p, validate=False))
+        if load_entry(_prep_key(norm, k_eig, n_wks), directory) is None:
+            todo.append(p)
+    if not todo:
+        return
+    desc = f"precomputing operators (k_eig={k_eig}{', wks' if n_wks else ''})"
+    bar = tqdm(total=len(todo), desc=desc, disable=not progress, dynamic_ncols=True)
+    jobs = [(p, k_eig, n_wks, directory) for p in todo]
+    if num_workers <= 1 or len(todo) == 1:
+        for job in jobs:
+            _prepare_star(job)
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        # One BLAS/OpenMP thread per worker: the children read these when they import numpy/torch.
+        saved = {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+        os.environ.update({v: "1" for v in saved})
+        try:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(min(num_workers, len(todo)), initializer=_pool_init) as pool:
+                for _ in pool.imap_unordered(_prepare_star, jobs):
+                    bar.update(1)
+        finally:
+            for v, val in saved.items():
+                if val is None:
+                    os.environ.pop(v, None)
+                else:
+                    os.environ[v] = val
+    bar.close()
+
+
+# ---------------------------------------------------------------------------------- the datasets
+def synthetic_dataset_root(params: Mapping[str, Any]) -> Path:
+    """Where the synthetic family with these parameters lives (``cache_dir()/datasets/synthetic-<hash>``)."""
+    p = _synthetic_params(params)
+    digest = hashlib.sha256(json.dumps(p, sort_keys=True).encode()).hexdigest()[:16]
+    return cache_dir() / "datasets" / f"synthetic-{digest}"
+
+
+def _synthetic_params(params: Mapping[str, Any]) -> dict[str, Any]:
+    p = {"n_shapes": 20, "seed": 0, "resolution": 2, "amount": 1.0, "remesh": True, "flip_fraction": 0.1, "prefix": "body"}
+    unknown = set(params) - set(p)
+    if unknown:
+        raise ValueError(f"unknown synthetic dataset options {sorted(unknown)} (known: {sorted(p)})")
+    p.update(params)
+    return p
+
+
+def make_synthetic_dataset(params: Mapping[str, Any]) -> Path:
+    """Generate (once) the synthetic family in the standard layout and return its root.
+
+    ``remesh: true`` gives every shape its own triangulation and vertex numbering
+    (:func:`~torchfmap.data.synthetic.remesh_variant`), so vertex ids carry no correspondence.
+    """
+    from ..data.synthetic import remesh_variant, shape_family, write_dataset
+
+    p = _synthetic_params(params)
+    root = synthetic_dataset_root(p)
+    if (root / ".complete").exists():
+        return root
+    shapes = shape_family(p["n_shapes"], seed=p["seed"], resolution=p["resolution"], amount=p["amount"], prefix=p["prefix"])
+    gt = None
+    if p["remesh"]:
+        out, gt = [], []
+        for k, s in enumerate(shapes):
+            new, corr = remesh_variant(s, seed=int(p["seed"]) * 100003 + k, flip_fraction=p["flip_fraction"], name=s.name)
+            out.append(new)
+            gt.append(corr)
+        shapes = out
+    tmp = root.with_name(f".{root.name}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_dataset(tmp, shapes, gt)
+    (tmp / "params.json").write_text(json.dumps(p, indent=1, sort_keys=True))
+    (tmp / ".complete").write_text("")
+    if root.exists():
+        shutil.rmtree(root, ignore_errors=True)
+    try:
+        os.replace(tmp, root)
+    except OSError:  # another process won the race: use its copy
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def resolve_names(spec: Any, all_names: Sequence[str] | None = None, default_format: str = "tr_reg_{:03d}") -> list[str]:
+    """Shape names from a config value.
+
+    ``spec`` is a list of names, a FAUST split name (``"train"``, ``"test"``, ``"all"``), or a dict
+    ``{start, stop[, format]}`` (``stop`` excluded; ``format`` defaults to ``default_format``).
+    ``None``: every name of ``all_names``.
+    """
+    if spec is None:
+        if all_names is None:
+            raise ValueError("no names given")
+        return list(all_names)
+    if isinstance(spec, str):
+        return faust_split(spec, default_format)
+    if isinstance(spec, Mapping):
+        return names_in_range(spec.get("format", default_format), int(spec["start"]), int(spec["stop"]))
+    return [str(n) for n in spec]
+
+
+class PairDataset(Dataset):
+    """Pairs of prepared shapes; items are ``{"x": side, "y": side}`` (see the module docstring).
+
+    Args:
+        store: name → per-shape record (tensors) from :class:`PairDataModule`.
+        pairs: ``(name_x, name_y)`` list.
+        input: network input kind.
+        augment: ``{"rotation": "none"|"up"|"so3", "up_axis": "x"|"y"|"z", "scale": s, "noise": σ}``
+            applied to the xyz input of each shape independently (scale factor uniform in
+            ``[1 − s, 1 + s]``, Gaussian noise of std σ); ``None`` for none.
+        with_gt: add ``faces`` and ``corr`` (ground-truth rows, optionally the ``rows`` subset) to the sides.
+    """
+
+    def __init__(self, store: dict, pairs: Sequence[tuple[str, str]], input: str = "xyz", augment: Mapping | None = None,
+                 with_gt: bool = False, rows: np.ndarray | None = None) -> None:
+        self.store, self.pairs, self.input = store, list(pairs), input
+        self.augment = dict(augment or {})
+        self.with_gt = with_gt
+        self.rows = None if rows is None else torch.as_tensor(rows, dtype=torch.int64)
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def _side(self, name: str) -> dict[str, Any]:
+        rec = self.store[name]
+        xyz = rec["verts"]
+        aug = self.augment
+        if aug and self.input != "wks":
+            R = random_rotation(aug.get("rotation", "none"), _axis(aug.get("up_axis", "z"))).to(xyz.dtype)
+            s = float(aug.get("scale", 0.0) or 0.0)
+            factor = 1.0 + s * (2 * float(torch.rand(())) - 1) if s else 1.0
+            xyz = (xyz @ R.T) * factor
+            sigma = float(aug.get("noise", 0.0) or 0.0)
+            if sigma:
+                xyz = xyz + sigma * torch.randn_like(xyz)
+        side = {
+            "name": name,
+            "feat": input_features(self.input, xyz, rec.get("wks")),
+            "verts": rec["verts"],
+            "mass": rec["mass"],
+            "evals": rec["evals"],
+            "evecs": rec["evecs"],
+            "gradX": rec["gradX"],
+            "gradY": rec["gradY"],
+        }
+        if self.with_gt:
+            side["faces"] = rec["faces"]
+            corr = rec["corr"]
+            side["corr"] = corr if self.rows is None else corr[self.rows]
+        return side
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        a, b = self.pairs[i]
+        return {"x": self._side(a), "y": self._side(b)}
+
+
+def _batch_side(side: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: (v.unsqueeze(0) if k in _BATCHED else v) for k, v in side.items()}
+
+
+def make_side(shape: Shape, ops, input: str = "xyz", n_wks: int = 128, batched: bool = True, name: str | None = None) -> dict[str, Any]:
+    """A side dict (as items hold it) for an already normalised ``shape`` and its
+    :class:`~torchfmap.gradients.DiffusionOperators` ``ops``; batched (``[1, …]``) by default."""
+    xyz = torch.as_tensor(shape.verts, dtype=ops.evecs.dtype, device=ops.evecs.device)
+    w = wks_features(ops.evals, ops.evecs, ops.mass, n_wks) if "wks" in input else None
+    side = {"name": name or shape.name, "feat": input_features(input, xyz, w), "verts": xyz, "mass": ops.mass,
+            "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY}
+    return _batch_side(side) if batched else side
+
+
+def collate_pair(items: Sequence[dict]) -> dict[str, Any]:
+    """Batch of one pair: dense per-vertex tensors get a leading dimension of 1; sparse operators,
+    faces, ground truth and names are passed through as they are (batch size must be 1)."""
+    if len(items) != 1:
+        raise ValueError(f"pairs are batched one at a time (batch_size=1), got {len(items)}")
+    return {side: _batch_side(v) for side, v in items[0].items()}
+
+
+class PairDataModule(L.LightningDataModule):
+    """Training pairs (all ordered pairs of the train shapes, reshuffled each epoch) and validation
+    pairs (a fixed, seeded subset of the ordered pairs of the val shapes).
+
+    Args:
+        dataset: a folder in the standard layout, or ``"synthetic"``.
+        synthetic: options of the synthetic family (``n_shapes``, ``seed``, ``resolution``, ``amount``,
+            ``remesh``, ``flip_fraction``, ``prefix``).
+        train, val: the shape names (see :func:`resolve_names`); by default the first 80 % (in
+            name order) / the rest; with only one given, the other is every remaining shape.
+        name_format: format of ``{start, stop}`` name ranges (default ``tr_reg_{:03d}``, or
+            ``<prefix>_{:03d}`` for the synthetic family).
+        n_val_pairs: how many validation pairs (``None``: all ordered pairs).
+        val_points: evaluate on this many evenly spaced ground-truth rows (``None``: all).
+        k_eig: eigenpairs per shape. input: ``"xyz"``, ``"wks"`` or ``"xyz+wks"``. n_wks: WKS energies.
+        augment: training augmentation of the xyz input (see :class:`PairDataset`).
+        num_workers: processes computing the operators (``≤ 1``: in this process).
+        seed: seed of the validation pair subset.
+        progress: show the precomputation progress bar.
+    """
+
+    def __init__(
+        self,
+        dataset: str = "synthetic",
+        synthetic: Mapping[str, Any] | None = None,
+        train: Any = None,
+        val: Any = None,
+        name_format: str | None = None,
+        n_val_pairs: int | None = 20,
+        val_points: int | None = None,
+        k_eig: int = 128,
+        input: str = "xyz",
+        n_wks: int = 128,
+        augment: Mapping[str, Any] | None = None,
+        num_workers: int = 1,
+        seed: int = 0,
+        progress: bool = True,
+        dtype: str = "float32",
+    ) -> None:
+        super().__init__()
+        input_channels(input, n_wks)  # validates
+        self.dataset, self.synthetic = dataset, dict(synthetic or {})
+        self.train_spec, self.val_spec = train, val
+        self.name_format = name_format
+        self.n_val_pairs, self.val_points = n_val_pairs, val_points
+        self.k_eig, self.input, self.n_wks = int(k_eig), input, int(n_wks)
+        self.augment = dict(augment or {})
+        self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
+        self.dtype = getattr(torch, dtype)
+        self.store: dict[str, dict[str, Any]] = {}
+        self.train_names: list[str] = []
+        self.val_names: list[str] = []
+        self.val_pairs: list[tuple[str, str]] = []
+
+    # ------------------------------------------------------------------ names and files
+    @property
+    def uses_wks(self) -> bool:
+        return "wks" in self.input
+
+    def root(self) -> Path:
+        if self.dataset == "synthetic":
+            return synthetic_dataset_root(self.synthetic)
+        return Path(self.dataset)
+
+    def _shape_dataset(self) -> ShapeDataset:
+        root = self.root()
+        same = self.dataset == "synthetic" and not _synthetic_params(self.synthetic)["remesh"]
+        return ShapeDataset(root, same_connectivity=same, validate=False, cache=False)
+
+    def _split(self, ds: ShapeDataset) -> tuple[list[str], list[str]]:
+        fmt = self.name_format
+        if fmt is None:
+            fmt = f"{_synthetic_params(self.synthetic)['prefix']}_{{:03d}}" if self.dataset == "synthetic" else "tr_reg_{:03d}"
+        names = ds.names
+        if self.train_spec is None and self.val_spec is None:  # first 80 % / the rest, in name order
+            cut = min(max(2, int(round(0.8 * len(names)))), len(names))
+            return names[:cut], names[cut:]
+        if self.train_spec is None:
+            val = resolve_names(self.val_spec, names, fmt)
+            train = [n for n in names if n not in set(val)]
+        else:
+            train = resolve_names(self.train_spec, names, fmt)
+            val = resolve_names(self.val_spec, [n for n in names if n not in set(train)], fmt)
+        for n in train + val:
+            if n not in ds:
+                raise FileNotFoundError(f"{ds.shape_root}: no shape named {n!r}")
+        overlap = set(train) & set(val)
+        if overlap:
+            warnings.warn(f"{len(overlap)} shapes are in both the train and val sets (e.g. {sorted(overlap)[0]!r})", stacklevel=2)
+        return train, val
+
+    # ------------------------------------------------------------------ Lightning hooks
+    def prepare_data(self) -> None:
+        """Generate the synthetic family if needed and precompute/cache every shape's operators
+        (called on one process per node)."""
+        if self.dataset == "synthetic":
+            make_synthetic_dataset(self.synthetic)
+        ds = self._shape_dataset()
+        train, val = self._split(ds)
+        names = list(dict.fromkeys(train + val))
+        paths = [str(ds.files[n]) for n in names]
+        _prepare_all(paths, self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None, self.progress)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.store:
+            return
+        ds = self._shape_dataset()
+        self.train_names, self.val_names = self._split(ds)
+        for name in dict.fromkeys(self.train_names + self.val_names):
+            self.store[name] = self._load(ds, name)
+        all_val = [(a, b) for a in self.val_names for b in self.val_names if a != b]
+        if self.n_val_pairs is not None and self.n_val_pairs < len(all_val):
+            rng = random.Random(self.seed)
+            all_val = sorted(rng.sample(all_val, int(self.n_val_pairs)))
+        self.val_pairs = all_val
+
+    def _load(self, ds: ShapeDataset, name: str) -> dict[str, Any]:
+        """One prepared shape as tensors (computing what the cache lacks)."""
+        item = ds[name]
+        norm, center, scale = _normalise(item["shape"])
+        n_wks = self.n_wks if self.uses_wks else None
+        entry = load_entry(_prep_key(norm, self.k_eig, n_wks))
+        if entry is None:  # not prepared (e.g. prepare_data skipped): do it now
+            prepare_shape(str(ds.files[name]), self.k_eig, n_wks)
+            entry = load_entry(_prep_key(norm, self.k_eig, n_wks))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            ops = diffusion_operators(norm, self.k_eig, dtype=self.dtype)
+        rec = {
+            "verts": torch.as_tensor(norm.verts, dtype=self.dtype),
+            "faces": torch.as_tensor(norm.faces),
+            "mass": ops.mass, "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY,
+            "corr": None if item["corr"] is None else torch.as_tensor(item["corr"], dtype=torch.int64),
+            "norm_center": torch.as_tensor(center), "norm_scale": float(scale),
+        }
+        if n_wks:
+            rec["wks"] = torch.as_tensor(entry["wks"], dtype=self.dtype)
+        return rec
+
+    def val_rows(self) -> np.ndarray | None:
+        """The ground-truth rows evaluated (evenly spaced), or ``None`` for all."""
+        if self.val_points is None or not self.val_pairs:
+            return None
+        p = min(int(self.store[n]["corr"].shape[0]) for n in self.val_names)
+        if self.val_points >= p:
+            return None
+        return np.unique(np.linspace(0, p - 1, int(self.val_points)).round().astype(np.int64))
+
+    def train_dataset(self) -> PairDataset:
+        pairs = [(a, b) for a in self.train_names for b in self.train_names if a != b]
+        return PairDataset(self.store, pairs, self.input, self.augment)
+
+    def val_dataset(self) -> PairDataset:
+        return PairDataset(self.store, self.val_pairs, self.input, None, with_gt=True, rows=self.val_rows())
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(self.train_dataset(), batch_size=1, shuffle=True, collate_fn=collate_pair, num_workers=0)
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(self.val_dataset(), batch_size=1, shuffle=False, collate_fn=collate_pair, num_workers=0)
