@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from .fmap.convert import fmap_to_pointmap
+from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.refine import zoomout
 from .gradients import diffusion_operators
 from .pipeline import MatchResult
@@ -171,6 +171,6 @@ def match_with_model(
             ev_x, ev_y, mass_y = bx.evecs, by.evecs, by.mass
         C, p2p = zoomout(C, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, return_p2p=True)
     else:
-        p2p = fmap_to_pointmap(C, ev_x[:, :k], ev_y[:, :k])
+        p2p = adjoint_fmap_to_pointmap(C, ev_x[:, :k], ev_y[:, :k])
     tick("refine" if zoomout_to else "pointmap", t)
     return MatchResult(p2p=p2p.cpu().numpy(), fmap=C.detach(), timings=timings)

@@ -12,7 +12,7 @@ with ``Π`` the soft point maps of the (cosine-similarity, temperature ``tau``) 
 estimated on ``n_soft`` random vertices of each shape (mass rescaled to the total area), which
 makes the coupling term ``O(n_soft²)`` instead of ``O(n²)``.
 
-Validation: the point map of ``C_xy`` (:func:`~torchfmap.fmap.convert.fmap_to_pointmap`,
+Validation: the point map of ``C_xy`` (:func:`~torchfmap.fmap.convert.adjoint_fmap_to_pointmap`,
 ``p2p_yx``: each vertex of Y to a vertex of X) and its mean geodesic error on X
 (:func:`~torchfmap.eval.evaluate_pairs`), logged ×100 as ``val/geo_err``.
 """
@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from ..eval import GeodesicDistances, evaluate_pairs
-from ..fmap.convert import fmap_to_pointmap
+from ..fmap.convert import adjoint_fmap_to_pointmap
 from ..nn.functional import regularized_fmap, regularized_fmap_pair, soft_fmap, spectral_projection
 from ..nn.losses import FMapLoss
 from ..nn.networks import DiffusionNet, PointMLP
@@ -211,7 +211,7 @@ class FMapModule(L.LightningModule):
         fx, fy = self.features(x), self.features(y)
         C_xy = self.fmaps(fx, fy, x, y, both=False)[0]
         k = C_xy.shape[-1]
-        return fmap_to_pointmap(C_xy, x["evecs"][0, :, :k], y["evecs"][0, :, :k])
+        return adjoint_fmap_to_pointmap(C_xy, x["evecs"][0, :, :k], y["evecs"][0, :, :k])
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int):
         x, y = batch["x"], batch["y"]
