@@ -143,6 +143,8 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help=f"Laplacian commutativity mask (default {d['mask']})")
     g.add_argument("--model", default=None, metavar="NAME_OR_PATH",
                    help="use a learned model (torchfmap.learned) instead of the classical pipeline")
+    g.add_argument("--finetune-steps", type=int, metavar="N", default=0,
+                   help="with --model: steps of per-pair test-time fine-tuning of the unsupervised loss (default 0)")
     g.add_argument("--no-cache", action="store_true", help="do not read or write the basis cache")
 
 
@@ -270,6 +272,9 @@ def _run_match(source, target, args: argparse.Namespace, matcher=None):
     """(p2p [n_source], timings) with the classical pipeline or, with --model, a learned one."""
     kwargs = _match_kwargs(args)
     if args.model is not None:
+        # The learned path refines with ZoomOut to --k-final when --refine zoomout (the default).
+        kwargs.update(zoomout_to=args.k_final if args.refine == "zoomout" else None, zoomout_step=args.step,
+                      finetune_steps=getattr(args, "finetune_steps", 0))
         fn = matcher or _learned_matcher()
         params = inspect.signature(fn).parameters
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
