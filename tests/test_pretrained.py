@@ -1,0 +1,24 @@
+"""The shipped FAUST_r model loads and maps a held-out FAUST_r pair (when the data is present)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import torchfmap as tfm
+from torchfmap.eval import evaluate_pairs
+from torchfmap.learned import PRETRAINED_DIR, load_model, match_with_model
+
+pytestmark = pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r.ckpt").exists(), reason="no shipped model in this build")
+
+
+def test_pretrained_maps_a_test_pair(faust_dir: Path):
+    a, b = "tr_reg_080", "tr_reg_081"  # test shapes: never seen in training (000-079)
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    model = load_model("pretrained")
+    res = match_with_model(sa, sb, model, zoomout_to=100, zoomout_step=5)
+    assert res.p2p.shape == (sa.n_verts,) and res.p2p.min() >= 0 and res.p2p.max() < sb.n_verts
+    err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
+    assert err < 0.03  # measured 1.1 (×100) for this pair with the step-1750 checkpoint
