@@ -20,7 +20,7 @@ import torch
 from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.refine import zoomout
 from .gradients import diffusion_operators
-from .pipeline import MatchResult
+from .pipeline import MatchResult, step_timer
 from .shape import Shape
 from .spectral import compute_basis
 
@@ -114,12 +114,7 @@ def match_with_model(
     from .training.datamodule import make_side
 
     timings: dict[str, float] = {}
-
-    def tick(name: str, t0: float) -> float:
-        timings[name] = time.perf_counter() - t0
-        if verbose:
-            print(f"  {name:<12s} {timings[name]:7.3f} s")
-        return time.perf_counter()
+    tick = step_timer(timings, verbose)
 
     t = time.perf_counter()
     module = load_model(model)

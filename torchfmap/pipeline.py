@@ -34,6 +34,18 @@ class MatchResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def step_timer(timings: dict[str, float], verbose: bool = False):
+    """``tick(name, t0) -> now``: records ``timings[name]`` (seconds since ``t0``), prints it if verbose."""
+
+    def tick(name: str, t0: float) -> float:
+        timings[name] = time.perf_counter() - t0
+        if verbose:
+            print(f"  {name:<12s} {timings[name]:7.3f} s")
+        return time.perf_counter()
+
+    return tick
+
+
 def spectral_descriptors(basis: SpectralBasis, kind: str = "wks", n_descr: int = 100, step: int = 5) -> torch.Tensor:
     """Descriptors ``[n, ⌈n_descr/step⌉]`` (``"wks"``, ``"hks"`` or ``"wks+hks"``), each column scaled to unit M-norm."""
     parts = []
@@ -92,12 +104,7 @@ def match_shapes(
         :class:`MatchResult` with ``p2p`` ``[n_source]`` into the target's vertices.
     """
     timings: dict[str, float] = {}
-
-    def tick(name: str, t0: float) -> float:
-        timings[name] = time.perf_counter() - t0
-        if verbose:
-            print(f"  {name:<12s} {timings[name]:7.3f} s")
-        return time.perf_counter()
+    tick = step_timer(timings, verbose)
 
     k_basis = max(k_init, k_final if refine == "zoomout" else k_init)
     for s in (source, target):
