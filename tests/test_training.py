@@ -26,14 +26,6 @@ REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "configs" / "smoke.yaml"
 
 
-@pytest.fixture
-def cache(tmp_path, monkeypatch) -> Path:
-    d = tmp_path / "cache"
-    d.mkdir()
-    monkeypatch.setenv("TORCHFMAP_CACHE", str(d))
-    return d
-
-
 def smoke_config(*overrides: str) -> dict:
     return apply_overrides(load_config(SMOKE), list(overrides))
 
@@ -50,13 +42,13 @@ def smoke_datamodule(**kw) -> PairDataModule:
 
 
 # ------------------------------------------------------------------------------------ data module
-def test_datamodule_items_and_cache(cache):
+def test_datamodule_items_and_cache(tmp_cache):
     dm = smoke_datamodule()
     dm.prepare_data()
-    prepared = sorted(p.name for p in cache.glob("*.npz"))
+    prepared = sorted(p.name for p in tmp_cache.glob("*.npz"))
     assert sum(n.startswith("trainprep-") for n in prepared) == 6
     dm.prepare_data()  # resuming: nothing recomputed, nothing new
-    assert sorted(p.name for p in cache.glob("*.npz")) == prepared
+    assert sorted(p.name for p in tmp_cache.glob("*.npz")) == prepared
     dm.setup("fit")
     assert len(dm.train_names) == 4 and len(dm.val_pairs) == 2
     assert not set(dm.train_names) & set(dm.val_names)
@@ -82,7 +74,7 @@ def test_random_rotation_is_a_rotation():
     assert torch.allclose(R[:, 1], torch.tensor([0.0, 1.0, 0.0], dtype=R.dtype))
 
 
-def test_wks_input_datamodule(cache):
+def test_wks_input_datamodule(tmp_cache):
     dm = smoke_datamodule(input="xyz+wks", n_wks=16)
     dm.prepare_data()
     dm.setup("fit")
@@ -91,14 +83,14 @@ def test_wks_input_datamodule(cache):
 
 
 # ------------------------------------------------------------------------------------------ module
-def test_nan_loss_skips_step(cache, monkeypatch):
+def test_nan_loss_skips_step(tmp_cache, monkeypatch):
     m = FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8)
     monkeypatch.setattr(m, "compute_loss", lambda batch: (torch.tensor(float("nan")), {}))
     assert m.training_step({"x": {"name": "a"}, "y": {"name": "b"}}, 0) is None
     assert m.n_skipped == 1
 
 
-def test_smoke_training_decreases_loss_and_reloads(cache, tmp_path):
+def test_smoke_training_decreases_loss_and_reloads(tmp_cache, tmp_path):
     # Overfit one pair (both directions), no sampling noise: the loss must fall steadily.
     cfg = smoke_config("data.train={start: 0, stop: 2}", "model.n_soft=null", "trainer.max_steps=30")
     out = tmp_path / "run"
@@ -115,7 +107,7 @@ def test_smoke_training_decreases_loss_and_reloads(cache, tmp_path):
     assert m.hparams.k == cfg["model"]["k"] and m.hparams.k_eig == cfg["data"]["k_eig"]
 
 
-def test_resume_continues_from_its_step(cache, tmp_path):
+def test_resume_continues_from_its_step(tmp_cache, tmp_path):
     out = tmp_path / "run"
     first = fit(smoke_config("trainer.max_steps=6", "trainer.val_check_interval=3"), out=out, quiet=True)
     assert first["global_step"] == 6
@@ -127,12 +119,12 @@ def test_resume_continues_from_its_step(cache, tmp_path):
 
 
 @pytest.mark.ddp
-def test_ddp_cpu_two_processes(cache, tmp_path):
+def test_ddp_cpu_two_processes(tmp_cache, tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, str(REPO / "train.py"), "--config", str(SMOKE), "--out", str(out), "--max-steps", "4",
            "--set", "trainer.devices=2", "trainer.strategy={name: ddp, process_group_backend: gloo}",
            "trainer.val_check_interval=3", "validate_before=false"]  # last step not validated: a final validate on both ranks
-    env = {**os.environ, "TORCHFMAP_CACHE": str(cache), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "TORCHFMAP_CACHE": str(tmp_cache), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     res = json.loads((out / "result.json").read_text())
@@ -142,7 +134,7 @@ def test_ddp_cpu_two_processes(cache, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ matching
-def test_match_with_model_returns_valid_map(cache):
+def test_match_with_model_returns_valid_map(tmp_cache):
     from torchfmap.data.synthetic import articulated_body, remesh_variant
     from torchfmap.learned import load_model, match_with_model
 
