@@ -21,6 +21,7 @@ from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.refine import zoomout
 from .gradients import diffusion_operators
 from .pipeline import MatchResult, step_timer
+from .sampling import farthest_point_sampling
 from .shape import Shape
 from .spectral import compute_basis
 
@@ -90,6 +91,7 @@ def match_with_model(
     *,
     finetune_lr: float | None = None,
     zoomout_step: int = 1,
+    zoomout_samples: int | None = 1500,
     cache: bool = True,
     verbose: bool = False,
 ) -> MatchResult:
@@ -104,6 +106,9 @@ def match_with_model(
             training loss on this pair, on a copy of the network (the model is left untouched).
         finetune_lr: learning rate of the fine-tuning (default: the model's ``lr``).
         zoomout_step: ZoomOut step.
+        zoomout_samples: run the intermediate ZoomOut iterations on this many farthest-point
+            samples per shape, as :func:`~torchfmap.pipeline.match_shapes` does (``None``: all
+            vertices; the final map is always extracted at full resolution).
         cache: use the disk cache for the operators and bases.
         verbose: print each step and its time.
 
@@ -164,7 +169,11 @@ def match_with_model(
         if zoomout_to > k_eig:
             bx, by = compute_basis(X, zoomout_to, cache=cache, dtype=dtype, device=device), compute_basis(Y, zoomout_to, cache=cache, dtype=dtype, device=device)
             ev_x, ev_y, mass_y = bx.evecs, by.evecs, by.mass
-        C, p2p = zoomout(C, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, return_p2p=True)
+        samples = None
+        if zoomout_samples is not None and zoomout_samples < min(X.n_verts, Y.n_verts):
+            samples = (torch.as_tensor(farthest_point_sampling(X.verts, zoomout_samples), device=device),
+                       torch.as_tensor(farthest_point_sampling(Y.verts, zoomout_samples), device=device))
+        C, p2p = zoomout(C, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, samples=samples, return_p2p=True)
     else:
         p2p = adjoint_fmap_to_pointmap(C, ev_x[:, :k], ev_y[:, :k])
     tick("refine" if zoomout_to else "pointmap", t)

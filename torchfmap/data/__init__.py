@@ -9,6 +9,7 @@ from .datasets import (
     read_pairs_file,
     read_vts,
 )
+from .remesh import decimate, ground_truth_offset, remesh, subdivide, transfer_correspondence
 from .synthetic import (
     JOINT_NAMES,
     JOINT_PARENTS,
@@ -26,4 +27,5 @@ __all__ = [
     "read_vts", "ground_truth_map",
     "JOINT_NAMES", "JOINT_PARENTS", "BodyTemplate", "articulated_body", "body_template",
     "random_pose", "remesh_variant", "shape_family", "write_dataset",
+    "decimate", "subdivide", "remesh", "transfer_correspondence", "ground_truth_offset",
 ]
