@@ -1,11 +1,15 @@
 """Classical pipeline: torchfmap vs pyFM on the same FAUST_r pairs, in one run.
 
-    python benchmarks/classical.py [--pairs test|faust_test|both] [--limit N] [--no-pyfm]
+    python benchmarks/classical.py [--pairs test|faust_test|both] [--limit N] [--no-pyfm] [--reuse-bases]
 
 For each pair (A, B) both methods map every vertex of A to a vertex of B, starting from the
-shapes on disk (bases included in the time: the torchfmap cache is disabled here), with WKS (100
-energies, every 5th), k = 20 and ZoomOut 20 → 100 in steps of 5. Errors are mean geodesic errors on
-B normalised by √area(B), ×100, computed by the same code for both.
+shapes in memory, with WKS (100 energies, every 5th), k = 20 and ZoomOut 20 → 100 in steps of 5.
+By default each pair computes its bases from scratch (the torchfmap cache is disabled, pyFM gets
+new meshes), so the seconds are end to end. ``--reuse-bases`` computes each shape's basis once
+(torchfmap's disk cache, pyFM's processed ``TriMesh``): the errors are the same, the run over all
+680 pairs much shorter, and the seconds then exclude the bases. Errors are mean geodesic errors on
+B normalised by √area(B), ×100, computed by the same code for both, all pairs with the same
+target sharing its geodesic solves.
 """
 from __future__ import annotations
 
@@ -24,13 +28,19 @@ from torchfmap.pipeline import match_shapes
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_pyfm(sa, sb, args):
+def run_pyfm(sa, sb, args, meshes=None):
     from pyFM.functional import FunctionalMapping
     from pyFM.mesh import TriMesh
 
+    def mesh(s):
+        if meshes is None:
+            return TriMesh(s.verts, s.faces, area_normalize=True, center=True)
+        if s.name not in meshes:
+            meshes[s.name] = TriMesh(s.verts, s.faces, area_normalize=True, center=True)
+        return meshes[s.name]
+
     # mesh1 = target B, mesh2 = source A: pyFM's p2p_21 is then A → B.
-    m1 = TriMesh(sb.verts, sb.faces, area_normalize=True, center=True)
-    m2 = TriMesh(sa.verts, sa.faces, area_normalize=True, center=True)
+    m1, m2 = mesh(sb), mesh(sa)
     fm = FunctionalMapping(m1, m2)
     fm.preprocess(n_descr=100, descr_type="WKS", subsample_step=5, k_process=100, verbose=False)
     fm.fit(K=(20, 20), w_descr=1e0, w_lap=1e-2, w_dcomm=1e-1, w_orient=args.pyfm_orient, verbose=False)
@@ -45,6 +55,7 @@ def main() -> int:
     ap.add_argument("--limit", type=int, default=None, help="first N pairs of each set")
     ap.add_argument("--no-pyfm", action="store_true")
     ap.add_argument("--pyfm-orient", type=float, default=0.0)
+    ap.add_argument("--reuse-bases", action="store_true", help="compute each shape's basis once (seconds then exclude bases)")
     args = ap.parse_args()
     data = Path(args.data)
     if not data.exists():
@@ -64,23 +75,35 @@ def main() -> int:
         return shapes[name]
 
     methods = ["torchfmap"] + ([] if args.no_pyfm else ["pyFM"])
+    meshes = {} if args.reuse_bases else None
     rows = []
     for set_name, pair_list in sets.items():
         pair_list = pair_list[: args.limit] if args.limit else pair_list
         for method in methods:
-            errs, secs = [], []
+            maps, secs = [], []
             for a, b in pair_list:
                 sa, sb = get(a), get(b)
                 t = time.perf_counter()
                 if method == "torchfmap":
-                    p2p = match_shapes(sa, sb, cache=False).p2p
+                    p2p = match_shapes(sa, sb, cache=args.reuse_bases).p2p
                 else:
-                    p2p = run_pyfm(sa, sb, args)
+                    p2p = run_pyfm(sa, sb, args, meshes)
                 secs.append(time.perf_counter() - t)
+                maps.append(p2p)
+                print(f"  {method:9s} {a} -> {b}: {secs[-1]:5.2f} s", flush=True)
+            by_target = {}
+            for j, (a, b) in enumerate(pair_list):
+                by_target.setdefault(b, []).append(j)
+            errs = np.zeros(len(pair_list))
+            for b, js in by_target.items():
                 if b not in geos:
-                    geos[b] = GeodesicDistances(sb)
-                errs.append(evaluate_pairs({b: (sb, geos[b])}, [(b, p2p, corr[a], corr[b])])[0].mean() * 100)
-                print(f"  {method:9s} {a} -> {b}: {errs[-1]:6.2f}  {secs[-1]:5.2f} s", flush=True)
+                    geos[b] = GeodesicDistances(shapes[b])
+                jobs = [(b, maps[j], corr[pair_list[j][0]], corr[b]) for j in js]
+                for j, e in zip(js, evaluate_pairs({b: (shapes[b], geos[b])}, jobs)):
+                    errs[j] = 100 * e.mean()
+            worst = int(np.argmax(errs))
+            print(f"  {method}: mean {errs.mean():.2f}, worst {pair_list[worst][0]} -> {pair_list[worst][1]} ({errs[worst]:.2f}), "
+                  f"{np.mean(errs > 10) * 100:.0f} % of pairs above 10", flush=True)
             rows.append((set_name, method, len(pair_list), float(np.mean(errs)), float(np.median(errs)), float(np.mean(secs))))
     print("\n| pairs | method | n | mean error ×100 | median | s / pair |")
     print("|---|---|---|---|---|---|")
