@@ -365,6 +365,36 @@ def test_chunked_matches_dense(dtype, tol):
         )
 
 
+def test_chunked_masks_match_unpadded_shapes():
+    """A padded batch through the chunked path with masks gives each shape's own unpadded result,
+    values and gradients (padded rows zero, padded columns receive no mass)."""
+    g = gen(31)
+    d, k = 6, 4
+    sizes = [(40, 35), (28, 22)]  # (n_y, n_x) per item; padded to (40, 35)
+    feats = [(rand(1, ny, d, g=g), rand(1, nx, d, g=g), rand(1, nx, k, g=g)) for ny, nx in sizes]
+    ny_max, nx_max = max(s[0] for s in sizes), max(s[1] for s in sizes)
+    fy_pad = torch.randn(len(sizes), ny_max, d, generator=g, dtype=f64)  # padding is garbage, not zeros
+    fx_pad = torch.randn(len(sizes), nx_max, d, generator=g, dtype=f64)
+    ev_pad = torch.randn(len(sizes), nx_max, k, generator=g, dtype=f64)
+    mask_y = torch.zeros(len(sizes), ny_max, dtype=torch.bool)
+    mask_x = torch.zeros(len(sizes), nx_max, dtype=torch.bool)
+    for b, ((ny, nx), (fy, fx, ev)) in enumerate(zip(sizes, feats)):
+        fy_pad[b, :ny], fx_pad[b, :nx], ev_pad[b, :nx] = fy[0], fx[0], ev[0]
+        mask_y[b, :ny], mask_x[b, :nx] = True, True
+    fy_pad.requires_grad_()
+    out = F.soft_pointmap_apply(fy_pad, fx_pad, ev_pad, 0.2, chunk=7, mask_x=mask_x, mask_y=mask_y)
+    out.square().sum().backward()
+    for b, ((ny, nx), (fy, fx, ev)) in enumerate(zip(sizes, feats)):
+        fy = fy.clone().requires_grad_()
+        ref = F.soft_pointmap_apply(fy, fx, ev, 0.2, chunk=7)
+        ref.square().sum().backward()
+        torch.testing.assert_close(out[b, :ny], ref[0], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(fy_pad.grad[b, :ny], fy.grad[0], rtol=1e-12, atol=1e-12)
+        assert bool((out[b, ny:] == 0).all())
+    dense = F.soft_pointmap(fy_pad.detach(), fx_pad, 0.2, mask_x=mask_x, mask_y=mask_y) @ ev_pad
+    torch.testing.assert_close(out.detach(), dense, rtol=1e-10, atol=1e-12)
+
+
 def test_soft_pointmap_module_learnable_tau():
     g = gen(28)
     fy, fx = rand(1, 9, 4, g=g), rand(1, 8, 4, g=g)

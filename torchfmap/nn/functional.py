@@ -108,19 +108,33 @@ def soft_pointmap(
     return P
 
 
-def _apply_chunk(fy: torch.Tensor, fx: torch.Tensor, f_x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-    return torch.softmax(fy @ fx.transpose(-1, -2) / tau, dim=-1) @ f_x
+def _apply_chunk(fy: torch.Tensor, fx: torch.Tensor, f_x: torch.Tensor, tau: torch.Tensor, mask_x: torch.Tensor | None) -> torch.Tensor:
+    logits = fy @ fx.transpose(-1, -2) / tau
+    if mask_x is not None:
+        logits = logits.masked_fill(~mask_x[..., None, :], float("-inf"))
+    return torch.softmax(logits, dim=-1) @ f_x
 
 
 def soft_pointmap_apply(
-    feat_y: torch.Tensor, feat_x: torch.Tensor, f_x: torch.Tensor, tau: float | torch.Tensor = 0.07, *, chunk: int = 1024
+    feat_y: torch.Tensor,
+    feat_x: torch.Tensor,
+    f_x: torch.Tensor,
+    tau: float | torch.Tensor = 0.07,
+    *,
+    chunk: int = 1024,
+    mask_x: torch.Tensor | None = None,
+    mask_y: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``Π_yx f_x`` ``[B, n_y, c]`` for ``f_x`` ``[B, n_x, c]`` without materialising ``Π``.
 
     Rows of Y are processed ``chunk`` at a time and each chunk is recomputed in the backward pass
     (activation checkpointing), so forward and backward memory is ``O(chunk · n_x)`` instead of
-    ``O(n_y · n_x)``: a 50k × 50k map fits in a few hundred MiB. Matches :func:`soft_pointmap` (no
-    Sinkhorn, no masks) to rounding. It takes no vertex masks: call it per shape, not on padded batches.
+    ``O(n_y · n_x)``: a 50k × 50k map fits in a few hundred MiB. Matches :func:`soft_pointmap`
+    without Sinkhorn to rounding, masks included.
+
+    Args:
+        mask_x, mask_y: ``[B, n]`` booleans of real (unpadded) vertices, as in :func:`soft_pointmap`:
+            padded columns get no mass, padded rows are zero.
     """
     fy = torch.nn.functional.normalize(feat_y, dim=-1)
     fx = torch.nn.functional.normalize(feat_x, dim=-1)
@@ -130,10 +144,11 @@ def soft_pointmap_apply(
     for s in range(0, fy.shape[-2], chunk):
         part = fy[..., s : s + chunk, :]
         if need_ckpt:
-            outs.append(checkpoint(_apply_chunk, part, fx, f_x, tau_t, use_reentrant=False))
+            outs.append(checkpoint(_apply_chunk, part, fx, f_x, tau_t, mask_x, use_reentrant=False))
         else:
-            outs.append(_apply_chunk(part, fx, f_x, tau_t))
-    return torch.cat(outs, dim=-2)
+            outs.append(_apply_chunk(part, fx, f_x, tau_t, mask_x))
+    out = torch.cat(outs, dim=-2)
+    return out if mask_y is None else out * mask_y[..., :, None]
 
 
 def pointmap_to_fmap_soft(P: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, mass_y: torch.Tensor) -> torch.Tensor:
@@ -150,6 +165,10 @@ def soft_fmap(
     tau: float | torch.Tensor = 0.07,
     *,
     chunk: int = 1024,
+    mask_x: torch.Tensor | None = None,
+    mask_y: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Functional map of the soft point map, ``Φ_y⁺ Π_yx Φ_x`` ``[B, k_y, k_x]``, memory-scalable."""
-    return evecs_y.transpose(-1, -2) @ (mass_y.unsqueeze(-1) * soft_pointmap_apply(feat_y, feat_x, evecs_x, tau, chunk=chunk))
+    """Functional map of the soft point map, ``Φ_y⁺ Π_yx Φ_x`` ``[B, k_y, k_x]``, memory-scalable
+    (:func:`soft_pointmap_apply`; ``mask_x``, ``mask_y`` ``[B, n]`` for padded batches)."""
+    pulled = soft_pointmap_apply(feat_y, feat_x, evecs_x, tau, chunk=chunk, mask_x=mask_x, mask_y=mask_y)
+    return evecs_y.transpose(-1, -2) @ (mass_y.unsqueeze(-1) * pulled)

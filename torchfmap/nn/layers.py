@@ -56,5 +56,5 @@ class SoftPointMap(nn.Module):
     def forward(self, feat_y, feat_x, mask_x=None, mask_y=None):
         return F.soft_pointmap(feat_y, feat_x, self.tau, sinkhorn_iters=self.sinkhorn_iters, hard=self.hard, mask_x=mask_x, mask_y=mask_y)
 
-    def fmap(self, feat_y, feat_x, evecs_x, evecs_y, mass_y):
-        return F.soft_fmap(feat_y, feat_x, evecs_x, evecs_y, mass_y, self.tau, chunk=self.chunk)
+    def fmap(self, feat_y, feat_x, evecs_x, evecs_y, mass_y, mask_x=None, mask_y=None):
+        return F.soft_fmap(feat_y, feat_x, evecs_x, evecs_y, mass_y, self.tau, chunk=self.chunk, mask_x=mask_x, mask_y=mask_y)
