@@ -133,3 +133,28 @@ def test_zoomout_does_not_increase_error_on_faust_pair(faust_dir):
     e0, e1 = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p, ca, cb)])[0].mean() for r in (init, zo))
     assert e1 <= e0
     assert e1 < 0.03  # a good pair: ZoomOut lands well under 3 (×100)
+
+
+def test_orthogonality_error_ranks_maps(make_bumpy_sphere):
+    """Zero for the identity, small for a near-isometric map, large for a scrambled one; and
+    select_pointmap keeps the good candidate."""
+    from torchfmap.fmap import orthogonality_error, select_pointmap
+
+    s = make_bumpy_sphere(3)
+    b = tfm.compute_basis(s, 30, cache=False)
+    n = s.n_verts
+    ident = torch.arange(n)
+    assert orthogonality_error(ident, b.evecs, b.evecs, b.mass) < 1e-10
+    rng = np.random.default_rng(0)
+    scrambled = torch.as_tensor(rng.permutation(n))
+    # Neighbour jitter: each vertex maps to a random vertex of one of its faces.
+    pick = rng.integers(0, 3, size=len(s.faces))
+    jitter = ident.clone()
+    jitter[torch.as_tensor(s.faces[:, 0])] = torch.as_tensor(s.faces[np.arange(len(s.faces)), pick])
+    e_scr = orthogonality_error(scrambled, b.evecs, b.evecs, b.mass)
+    e_jit = orthogonality_error(jitter, b.evecs, b.evecs, b.mass)
+    assert e_jit < 0.5 < e_scr
+    best, scores = select_pointmap([scrambled, jitter, ident], b.evecs, b.evecs, b.mass)
+    assert best == 2 and scores[0] > scores[1] > scores[2]
+    with pytest.raises(ValueError, match="no candidate"):
+        select_pointmap([], b.evecs, b.evecs, b.mass)

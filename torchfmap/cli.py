@@ -145,6 +145,9 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help="use a learned model (torchfmap.learned) instead of the classical pipeline")
     g.add_argument("--finetune-steps", type=int, metavar="N", default=0,
                    help="with --model: steps of per-pair test-time fine-tuning of the unsupervised loss (default 0)")
+    g.add_argument("--with-classical", action="store_true",
+                   help="with --model: also run the classical pipeline and keep the map closer to an isometry "
+                        "(smaller ||C^T C - I||); slower, far fewer failed pairs")
     g.add_argument("--no-cache", action="store_true", help="do not read or write the basis cache")
 
 
@@ -269,12 +272,13 @@ def _learned_matcher():
 
 
 def _run_match(source, target, args: argparse.Namespace, matcher=None):
-    """(p2p [n_source], timings) with the classical pipeline or, with --model, a learned one."""
+    """(p2p [n_source], timings, info) with the classical pipeline or, with --model, a learned one;
+    ``info``: what produced the map and the candidates' scores, when the matcher says."""
     kwargs = _match_kwargs(args)
     if args.model is not None:
         # The learned path refines with ZoomOut to --k-final when --refine zoomout (the default).
         kwargs.update(zoomout_to=args.k_final if args.refine == "zoomout" else None, zoomout_step=args.step,
-                      finetune_steps=getattr(args, "finetune_steps", 0))
+                      finetune_steps=getattr(args, "finetune_steps", 0), with_classical=getattr(args, "with_classical", False))
         fn = matcher or _learned_matcher()
         params = inspect.signature(fn).parameters
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
@@ -291,7 +295,8 @@ def _run_match(source, target, args: argparse.Namespace, matcher=None):
     p2p = np.asarray(p2p.detach().cpu().numpy() if hasattr(p2p, "detach") else p2p, dtype=np.int64).reshape(-1)
     if p2p.shape[0] != source.n_verts:
         raise CLIError(f"the matcher returned {p2p.shape[0]} entries for a source of {source.n_verts} vertices")
-    return p2p, timings
+    info = {"method": getattr(res, "method", None), "scores": dict(getattr(res, "scores", None) or {})}
+    return p2p, timings, info
 
 
 def cmd_match(args: argparse.Namespace) -> int:
@@ -307,7 +312,10 @@ def cmd_match(args: argparse.Namespace) -> int:
     else:
         print(f"matching: {args.descriptors} descriptors, k {args.k_init}"
               + (f" -> {args.k_final} (ZoomOut, step {args.step})" if args.refine == "zoomout" else f", refine {args.refine}"))
-    p2p, timings = _run_match(source, target, args, matcher)
+    p2p, timings, info = _run_match(source, target, args, matcher)
+    if info["scores"]:
+        print("  candidates (||C^T C - I||, smaller is kept): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in info["scores"].items()) + f" -> kept {info['method']}")
     t0 = time.perf_counter()
     _write_map(args.output, p2p)
     t_write = time.perf_counter() - t0
@@ -532,7 +540,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                                         source["shape"].n_verts, target["shape"].n_verts)
                 else:
                     _check_k(args, source["shape"], target["shape"])
-                    p2p, _ = _run_match(source["shape"], target["shape"], args, matcher)
+                    p2p, _, _ = _run_match(source["shape"], target["shape"], args, matcher)
                 match_time += time.perf_counter() - t0
                 if source["corr"].shape != target["corr"].shape:
                     raise CLIError(f"{sname} and {tname} have ground truth of different lengths "

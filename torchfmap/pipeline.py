@@ -27,11 +27,17 @@ class MatchResult:
         fmap: ``C`` ``[k, k]`` from target functions to source functions (``C_xy`` with X = target,
             Y = source, as in the package convention, since ``p2p`` is ``p2p_yx``).
         timings: seconds per step.
+        method: what produced the map: ``"classical"`` or ``"model"`` (with a classical check,
+            whichever of the two was kept).
+        scores: the :func:`~torchfmap.fmap.quality.orthogonality_error` of each candidate, when
+            candidates were compared.
     """
 
     p2p: np.ndarray
     fmap: torch.Tensor
     timings: dict[str, float] = field(default_factory=dict)
+    method: str = "classical"
+    scores: dict[str, float] = field(default_factory=dict)
 
 
 def step_timer(timings: dict[str, float], verbose: bool = False):
