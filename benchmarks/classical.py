@@ -1,6 +1,6 @@
 """Classical pipeline: torchfmap vs pyFM on the same FAUST_r pairs, in one run.
 
-    python benchmarks/classical.py [--pairs test|faust_test|both] [--limit N] [--no-pyfm] [--reuse-bases]
+    python benchmarks/classical.py [--pairs test|faust_test|both] [--limit N] [--every N] [--no-pyfm] [--reuse-bases]
 
 For each pair (A, B) both methods map every vertex of A to a vertex of B, starting from the
 shapes in memory, with WKS (100 energies, every 5th), k = 20 and ZoomOut 20 → 100 in steps of 5.
@@ -14,6 +14,7 @@ target sharing its geodesic solves.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -53,9 +54,13 @@ def main() -> int:
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
     ap.add_argument("--pairs", choices=["test", "faust_test", "both"], default="both")
     ap.add_argument("--limit", type=int, default=None, help="first N pairs of each set")
+    ap.add_argument("--every", type=int, default=1, help="every N-th pair of each set (spread over all shapes)")
     ap.add_argument("--no-pyfm", action="store_true")
     ap.add_argument("--pyfm-orient", type=float, default=0.0)
     ap.add_argument("--reuse-bases", action="store_true", help="compute each shape's basis once (seconds then exclude bases)")
+    ap.add_argument("--out", default="runs/bench/classical.jsonl",
+                    help="per-pair results (JSON lines); an existing file is resumed, so use a new name for a "
+                        "run with other settings")
     args = ap.parse_args()
     data = Path(args.data)
     if not data.exists():
@@ -66,7 +71,7 @@ def main() -> int:
         sets["test_pairs.txt (300)"] = read_pairs_file(data / "test_pairs.txt")
     if args.pairs in ("faust_test", "both"):
         sets["080-099 ordered (380)"] = all_pairs(faust_split("test"))
-    shapes, corr, geos = {}, {}, {}
+    shapes, corr = {}, {}
 
     def get(name):
         if name not in shapes:
@@ -76,35 +81,49 @@ def main() -> int:
 
     methods = ["torchfmap"] + ([] if args.no_pyfm else ["pyFM"])
     meshes = {} if args.reuse_bases else None
+    # Results go to a JSON-lines file as they come, so an interrupted run resumes where it stopped.
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = {}
+    if out.exists():
+        for line in out.read_text().splitlines():
+            r = json.loads(line)
+            done[(r["set"], r["method"], r["source"], r["target"])] = r
     rows = []
-    for set_name, pair_list in sets.items():
-        pair_list = pair_list[: args.limit] if args.limit else pair_list
-        for method in methods:
-            maps, secs = [], []
-            for a, b in pair_list:
-                sa, sb = get(a), get(b)
-                t = time.perf_counter()
-                if method == "torchfmap":
-                    p2p = match_shapes(sa, sb, cache=args.reuse_bases).p2p
-                else:
-                    p2p = run_pyfm(sa, sb, args, meshes)
-                secs.append(time.perf_counter() - t)
-                maps.append(p2p)
-                print(f"  {method:9s} {a} -> {b}: {secs[-1]:5.2f} s", flush=True)
-            by_target = {}
-            for j, (a, b) in enumerate(pair_list):
-                by_target.setdefault(b, []).append(j)
-            errs = np.zeros(len(pair_list))
-            for b, js in by_target.items():
-                if b not in geos:
-                    geos[b] = GeodesicDistances(shapes[b])
-                jobs = [(b, maps[j], corr[pair_list[j][0]], corr[b]) for j in js]
-                for j, e in zip(js, evaluate_pairs({b: (shapes[b], geos[b])}, jobs)):
-                    errs[j] = 100 * e.mean()
-            worst = int(np.argmax(errs))
-            print(f"  {method}: mean {errs.mean():.2f}, worst {pair_list[worst][0]} -> {pair_list[worst][1]} ({errs[worst]:.2f}), "
-                  f"{np.mean(errs > 10) * 100:.0f} % of pairs above 10", flush=True)
-            rows.append((set_name, method, len(pair_list), float(np.mean(errs)), float(np.median(errs)), float(np.mean(secs))))
+    with open(out, "a") as log:
+        for set_name, pair_list in sets.items():
+            pair_list = pair_list[:: args.every][: args.limit] if args.limit else pair_list[:: args.every]
+            # Pairs sorted by target: one memoised geodesic solver alive at a time.
+            order = sorted(range(len(pair_list)), key=lambda j: pair_list[j][1])
+            geo_name, geo = None, None
+            for j in order:
+                a, b = pair_list[j]
+                for method in methods:
+                    key = (set_name, method, a, b)
+                    if key in done:
+                        continue
+                    sa, sb = get(a), get(b)
+                    t = time.perf_counter()
+                    if method == "torchfmap":
+                        p2p = match_shapes(sa, sb, cache=args.reuse_bases).p2p
+                    else:
+                        p2p = run_pyfm(sa, sb, args, meshes)
+                    sec = time.perf_counter() - t
+                    if geo_name != b:
+                        geo_name, geo = b, GeodesicDistances(sb, memo=True)
+                    err = 100 * float(evaluate_pairs({b: (sb, geo)}, [(b, p2p, corr[a], corr[b])])[0].mean())
+                    done[key] = r = {"set": set_name, "method": method, "source": a, "target": b, "error": err, "seconds": sec}
+                    log.write(json.dumps(r) + "\n")
+                    log.flush()
+                    print(f"  {method:9s} {a} -> {b}: {err:6.2f}  {sec:5.2f} s", flush=True)
+            for method in methods:
+                res = [done[(set_name, method, a, b)] for a, b in pair_list if (set_name, method, a, b) in done]
+                errs = np.array([r["error"] for r in res])
+                secs = np.array([r["seconds"] for r in res])
+                worst = res[int(np.argmax(errs))]
+                print(f"  {method}: mean {errs.mean():.2f}, worst {worst['source']} -> {worst['target']} ({errs.max():.2f}), "
+                      f"{np.mean(errs > 10) * 100:.0f} % of pairs above 10", flush=True)
+                rows.append((set_name, method, len(res), float(errs.mean()), float(np.median(errs)), float(secs.mean())))
     print("\n| pairs | method | n | mean error ×100 | median | s / pair |")
     print("|---|---|---|---|---|---|")
     for r in rows:

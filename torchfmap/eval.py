@@ -15,8 +15,12 @@ class GeodesicDistances:
     """Geodesic distances on one mesh by the heat method (Crane et al. 2013, via potpourri3d),
     computed from a source only when asked; never a dense n × n matrix."""
 
-    def __init__(self, shape: Shape):
+    def __init__(self, shape: Shape, memo: bool = False):
+        """``memo``: keep every distance column computed (``n`` floats each), for callers that
+        evaluate many maps onto this target one at a time; at most ``n × n`` floats."""
         import potpourri3d as pp3d
+
+        self._memo: dict[int, np.ndarray] | None = {} if memo else None
 
         if shape.faces is None:
             self._solver = pp3d.PointCloudHeatSolver(shape.verts)
@@ -28,7 +32,12 @@ class GeodesicDistances:
 
     def from_source(self, v: int) -> np.ndarray:
         """``[n]`` distances from vertex ``v`` (units of the mesh)."""
-        return np.asarray(self._fn(int(v)))
+        if self._memo is None:
+            return np.asarray(self._fn(int(v)))
+        col = self._memo.get(int(v))
+        if col is None:
+            col = self._memo[int(v)] = np.asarray(self._fn(int(v)), dtype=np.float32)
+        return col
 
 
 def geodesic_error(
