@@ -1,0 +1,118 @@
+#!/usr/bin/env python
+"""A trained model on the FAUST_r test protocol: all 380 ordered pairs of 080–099.
+
+    python benchmarks/learned.py [--model pretrained] [--every N] [--out runs/bench/learned.jsonl]
+
+For every pair (source → target), in one run and on the same maps:
+
+* ``network``: the model's functional map (k = the model's k), adjoint point-map extraction;
+* ``network + ZoomOut``: then ZoomOut to k = 100 in steps of 5 (on 1500 samples, final step at
+  full resolution) — what ``torchfmap match --model`` does by default;
+* ``classical``: :func:`torchfmap.pipeline.match_shapes` with its defaults;
+* ``network + ZoomOut, classical check``: of the two maps above, the one with the smaller
+  ``‖CᵀC − I‖`` (:func:`torchfmap.fmap.select_pointmap`), as ``--with-classical`` does.
+
+Errors: mean geodesic error on the target, normalised by √area, ×100. Seconds: per pair, with the
+operators and bases already cached (the first use of each shape computes them; that time is
+excluded by a warm-up pass over the shapes). Results are appended to a JSON-lines file as they come,
+so an interrupted run resumes where it stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import torchfmap as tfm
+from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file, read_vts
+from torchfmap.eval import GeodesicDistances, evaluate_pairs
+from torchfmap.fmap import select_pointmap
+from torchfmap.learned import load_model, match_with_model
+from torchfmap.pipeline import match_shapes
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = ("network", "network + ZoomOut", "classical", "network + ZoomOut, classical check")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
+    ap.add_argument("--model", default="pretrained")
+    ap.add_argument("--pairs", default=None, help="pairs file (default: all ordered pairs of 080-099)")
+    ap.add_argument("--every", type=int, default=1, help="every N-th pair")
+    ap.add_argument("--k-final", type=int, default=100)
+    ap.add_argument("--out", default="runs/bench/learned.jsonl", help="per-pair results; an existing file is resumed")
+    args = ap.parse_args()
+    data = Path(args.data)
+    if not data.exists():
+        print(f"no FAUST_r at {data}", file=sys.stderr)
+        return 2
+    pair_list = (read_pairs_file(args.pairs) if args.pairs else all_pairs(faust_split("test")))[:: args.every]
+    names = sorted({n for p in pair_list for n in p})
+    shapes = {n: tfm.load_shape(data / "off" / f"{n}.off") for n in names}
+    corr = {n: read_vts(data / "corres" / f"{n}.vts") for n in names}
+    model = load_model(args.model)
+    t0 = time.perf_counter()
+    for n in names:  # warm-up: operators and bases into the cache, so the seconds below exclude them
+        match_with_model(shapes[n], shapes[n], model)
+        tfm.compute_basis(shapes[n].normalized(area=True, center=True), max(args.k_final, int(model.hparams.k_eig)))
+    print(f"{len(pair_list)} pairs of {len(names)} shapes; operators and bases ready in {time.perf_counter() - t0:.0f} s", flush=True)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = {}
+    if out.exists():
+        for line in out.read_text().splitlines():
+            r = json.loads(line)
+            done[(r["source"], r["target"])] = r
+    geo_name = geo = None
+    with open(out, "a") as log:
+        for a, b in sorted(pair_list, key=lambda p: p[1]):
+            if (a, b) in done:
+                continue
+            sa, sb = shapes[a], shapes[b]
+            secs, maps = {}, {}
+            t = time.perf_counter()
+            maps["network"] = match_with_model(sa, sb, model).p2p
+            secs["network"] = time.perf_counter() - t
+            t = time.perf_counter()
+            maps["network + ZoomOut"] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5).p2p
+            secs["network + ZoomOut"] = time.perf_counter() - t
+            t = time.perf_counter()
+            maps["classical"] = match_shapes(sa, sb).p2p
+            secs["classical"] = time.perf_counter() - t
+            t = time.perf_counter()
+            bx = tfm.compute_basis(sb.normalized(area=True, center=True), args.k_final)
+            by = tfm.compute_basis(sa.normalized(area=True, center=True), args.k_final)
+            cands = [torch.as_tensor(maps["network + ZoomOut"]), torch.as_tensor(maps["classical"])]
+            best, scores = select_pointmap(cands, bx.evecs, by.evecs, by.mass)
+            maps[METHODS[3]] = cands[best].numpy()
+            secs[METHODS[3]] = secs["network + ZoomOut"] + secs["classical"] + time.perf_counter() - t
+            if geo_name != b:
+                geo_name, geo = b, GeodesicDistances(sb, memo=True)
+            errs = evaluate_pairs({b: (sb, geo)}, [(b, maps[m], corr[a], corr[b]) for m in METHODS])
+            r = {"source": a, "target": b, "kept": ["network + ZoomOut", "classical"][best], "scores": scores,
+                 "error": {m: 100 * float(e.mean()) for m, e in zip(METHODS, errs)}, "seconds": secs}
+            done[(a, b)] = r
+            log.write(json.dumps(r) + "\n")
+            log.flush()
+            print(f"  {a} -> {b}: " + "  ".join(f"{r['error'][m]:6.2f}" for m in METHODS) + f"  (kept {r['kept']})", flush=True)
+    res = [done[p] for p in pair_list if p in done]
+    print(f"\nmodel: {args.model}; {len(res)} pairs\n")
+    print("| method | mean error ×100 | median | pairs above 10 | s / pair |")
+    print("|---|---|---|---|---|")
+    for m in METHODS:
+        e = np.array([r["error"][m] for r in res])
+        s = np.array([r["seconds"][m] for r in res])
+        print(f"| {m} | {e.mean():.2f} | {np.median(e):.2f} | {int((e > 10).sum())} | {s.mean():.2f} |")
+    kept = sum(r["kept"] == "classical" for r in res)
+    print(f"\nthe check kept the classical map on {kept} of {len(res)} pairs")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
