@@ -270,10 +270,14 @@ def orientation_operators(
     phi = evecs.detach().cpu().numpy().astype(np.float64)
     grad_phi = [Gi @ phi for Gi in G]  # each [m, k]
     descr_np = descr.detach().cpu().numpy().astype(np.float64)
-    ops = []
-    for j in range(descr_np.shape[1]):
-        gf = np.stack([Gi @ descr_np[:, j] for Gi in G], 1)  # [m, 3]
-        rot = np.cross(normal, gf)
-        inner = sum(rot[:, a : a + 1] * grad_phi[a] for a in range(3))  # [m, k]: ⟨n×∇f, ∇φ_l⟩ per face
-        ops.append(phi.T @ (F2V @ inner))  # F2V carries the vertex areas, so this is Φᵀ M (·)
-    return torch.as_tensor(np.stack(ops), dtype=evecs.dtype, device=evecs.device)
+    grad_f = np.stack([Gi @ descr_np for Gi in G], -1)  # [m, d, 3]
+    rot = np.cross(normal[:, None, :], grad_f)  # n × ∇f per face and descriptor
+    # Φᵀ F2V X = Ψᵀ X with Ψ = F2Vᵀ Φ: all descriptors at once, op_j = Σ_a Ψᵀ diag(rot_aj) ∇_a Φ
+    # (F2V carries the vertex areas, so this is Φᵀ M ⟨n×∇f, ∇Φ⟩).
+    psi = F2V.T @ phi  # [m, k]
+    m_, k = psi.shape
+    d = rot.shape[1]
+    ops = np.zeros((d * k, k))
+    for a in range(3):  # one [d·k, m] × [m, k] product per axis
+        ops += (rot[:, :, a, None] * psi[:, None, :]).reshape(m_, d * k).T @ grad_phi[a]
+    return torch.as_tensor(ops.reshape(d, k, k), dtype=evecs.dtype, device=evecs.device)
