@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _results import load_results
+
 import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
@@ -83,12 +85,7 @@ def main() -> int:
     meshes = {} if args.reuse_bases else None
     # Results go to a JSON-lines file as they come, so an interrupted run resumes where it stopped.
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    done = {}
-    if out.exists():
-        for line in out.read_text().splitlines():
-            r = json.loads(line)
-            done[(r["set"], r["method"], r["source"], r["target"])] = r
+    done = load_results(out, lambda r: (r["set"], r["method"], r["source"], r["target"]))
     rows = []
     with open(out, "a") as log:
         for set_name, pair_list in sets.items():

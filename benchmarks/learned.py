@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from _results import load_results
+
 import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file, read_vts
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
@@ -63,12 +65,7 @@ def main() -> int:
         tfm.compute_basis(shapes[n].normalized(area=True, center=True), max(args.k_final, int(model.hparams.k_eig)))
     print(f"{len(pair_list)} pairs of {len(names)} shapes; operators and bases ready in {time.perf_counter() - t0:.0f} s", flush=True)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    done = {}
-    if out.exists():
-        for line in out.read_text().splitlines():
-            r = json.loads(line)
-            done[(r["source"], r["target"])] = r
+    done = load_results(out, lambda r: (r["source"], r["target"]))
     geo_name = geo = None
     with open(out, "a") as log:
         for a, b in sorted(pair_list, key=lambda p: p[1]):
