@@ -21,12 +21,12 @@ def test_pretrained_maps_a_test_pair(faust_dir: Path):
     res = match_with_model(sa, sb, model, zoomout_to=100, zoomout_step=5)
     assert res.p2p.shape == (sa.n_verts,) and res.p2p.min() >= 0 and res.p2p.max() < sb.n_verts
     err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
-    assert err < 0.03  # measured 1.1 (×100) for this pair with the step-1750 checkpoint
+    assert err < 0.03  # measured 1.09 (×100) for this pair with the shipped (step-8000) model
 
 
 def test_classical_check_rescues_a_failed_pair(faust_dir: Path):
-    """098 -> 080: the shipped network maps it badly (error 28.9 with ZoomOut, measured), the
-    classical pipeline well (1.4); the orthogonality check must keep the classical map."""
+    """098 -> 080: the shipped network maps it badly (error 27.7 with ZoomOut, measured with the
+    step-8000 model), the classical pipeline well (1.4): the check must end with a good map."""
     a, b = "tr_reg_098", "tr_reg_080"
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
