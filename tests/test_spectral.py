@@ -175,8 +175,10 @@ def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k):
     W, M = laplacian_and_mass(s, mass=mass)
     ev, _ = eigsh_smallest(W, M, k)
     Mm = sp.diags(M) if isinstance(M, np.ndarray) else M
-    ref = spla.eigsh(W, k, Mm, sigma=-0.01)[0]
-    np.testing.assert_allclose(ev[1:], np.sort(ref)[1:], rtol=1e-8)
+    # Dense reference: scipy's own eigsh(sigma=...) sometimes drops a copy of a repeated eigenvalue
+    # here (seen once with FEM mass: 4 copies of a 5-fold one), a dense solve never does.
+    ref = sla.eigh(W.toarray(), Mm.toarray(), subset_by_index=[0, k - 1], eigvals_only=True)
+    np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-8)
 
 
 def test_point_cloud_robust_basis(make_icosphere):
