@@ -39,6 +39,7 @@ from torchfmap.pipeline import match_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("network", "network + ZoomOut", "classical", "network + ZoomOut, classical check")
+ROTATION = "network + ZoomOut, rotation search"
 
 
 def main() -> int:
@@ -48,6 +49,8 @@ def main() -> int:
     ap.add_argument("--pairs", default=None, help="pairs file (default: all ordered pairs of 080-099)")
     ap.add_argument("--every", type=int, default=1, help="every N-th pair")
     ap.add_argument("--k-final", type=int, default=100)
+    ap.add_argument("--rotations", type=int, default=1,
+                    help="N > 1: only the row 'network + ZoomOut, rotation search' (match_with_model(rotations=N))")
     ap.add_argument("--out", default="runs/bench/learned.jsonl", help="per-pair results; an existing file is resumed")
     args = ap.parse_args()
     data = Path(args.data)
@@ -73,41 +76,49 @@ def main() -> int:
                 continue
             sa, sb = shapes[a], shapes[b]
             secs, maps = {}, {}
-            t = time.perf_counter()
-            maps["network"] = match_with_model(sa, sb, model).p2p
-            secs["network"] = time.perf_counter() - t
-            t = time.perf_counter()
-            maps["network + ZoomOut"] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5).p2p
-            secs["network + ZoomOut"] = time.perf_counter() - t
-            t = time.perf_counter()
-            maps["classical"] = match_shapes(sa, sb).p2p
-            secs["classical"] = time.perf_counter() - t
-            t = time.perf_counter()
-            bx = tfm.compute_basis(sb.normalized(area=True, center=True), args.k_final)
-            by = tfm.compute_basis(sa.normalized(area=True, center=True), args.k_final)
-            cands = [torch.as_tensor(maps["network + ZoomOut"]), torch.as_tensor(maps["classical"])]
-            best, scores = select_pointmap(cands, bx.evecs, by.evecs, by.mass)
-            maps[METHODS[3]] = cands[best].numpy()
-            secs[METHODS[3]] = secs["network + ZoomOut"] + secs["classical"] + time.perf_counter() - t
+            methods = METHODS if args.rotations <= 1 else (ROTATION,)
+            best, scores = 0, []
+            if args.rotations > 1:
+                t = time.perf_counter()
+                maps[ROTATION] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5, rotations=args.rotations).p2p
+                secs[ROTATION] = time.perf_counter() - t
+            else:
+                t = time.perf_counter()
+                maps["network"] = match_with_model(sa, sb, model).p2p
+                secs["network"] = time.perf_counter() - t
+                t = time.perf_counter()
+                maps["network + ZoomOut"] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5).p2p
+                secs["network + ZoomOut"] = time.perf_counter() - t
+                t = time.perf_counter()
+                maps["classical"] = match_shapes(sa, sb).p2p
+                secs["classical"] = time.perf_counter() - t
+                t = time.perf_counter()
+                bx = tfm.compute_basis(sb.normalized(area=True, center=True), args.k_final)
+                by = tfm.compute_basis(sa.normalized(area=True, center=True), args.k_final)
+                cands = [torch.as_tensor(maps["network + ZoomOut"]), torch.as_tensor(maps["classical"])]
+                best, scores = select_pointmap(cands, bx.evecs, by.evecs, by.mass)
+                maps[METHODS[3]] = cands[best].numpy()
+                secs[METHODS[3]] = secs["network + ZoomOut"] + secs["classical"] + time.perf_counter() - t
             if geo_name != b:
                 geo_name, geo = b, GeodesicDistances(sb, memo=True)
-            errs = evaluate_pairs({b: (sb, geo)}, [(b, maps[m], corr[a], corr[b]) for m in METHODS])
-            r = {"source": a, "target": b, "kept": ["network + ZoomOut", "classical"][best], "scores": scores,
-                 "error": {m: 100 * float(e.mean()) for m, e in zip(METHODS, errs)}, "seconds": secs}
+            errs = evaluate_pairs({b: (sb, geo)}, [(b, maps[m], corr[a], corr[b]) for m in methods])
+            r = {"source": a, "target": b, "kept": ["network + ZoomOut", "classical"][best] if args.rotations <= 1 else ROTATION, "scores": scores,
+                 "error": {m: 100 * float(e.mean()) for m, e in zip(methods, errs)}, "seconds": secs}
             done[(a, b)] = r
             log.write(json.dumps(r) + "\n")
             log.flush()
-            print(f"  {a} -> {b}: " + "  ".join(f"{r['error'][m]:6.2f}" for m in METHODS) + f"  (kept {r['kept']})", flush=True)
+            print(f"  {a} -> {b}: " + "  ".join(f"{r['error'][m]:6.2f}" for m in methods) + f"  (kept {r['kept']})", flush=True)
     res = [done[p] for p in pair_list if p in done]
     print(f"\nmodel: {args.model}; {len(res)} pairs\n")
     print("| method | mean error ×100 | median | pairs above 10 | s / pair |")
     print("|---|---|---|---|---|")
-    for m in METHODS:
+    for m in [m for m in (*METHODS, ROTATION) if all(m in r["error"] for r in res)]:
         e = np.array([r["error"][m] for r in res])
         s = np.array([r["seconds"][m] for r in res])
         print(f"| {m} | {e.mean():.2f} | {np.median(e):.2f} | {int((e > 10).sum())} | {s.mean():.2f} |")
-    kept = sum(r["kept"] == "classical" for r in res)
-    print(f"\nthe check kept the classical map on {kept} of {len(res)} pairs")
+    if args.rotations <= 1:
+        kept = sum(r["kept"] == "classical" for r in res)
+        print(f"\nthe check kept the classical map on {kept} of {len(res)} pairs")
     return 0
 
 

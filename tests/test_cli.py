@@ -356,3 +356,15 @@ def test_error_k_init_too_large_for_memory(pair_files, tmp_path, capsys):
     src, tgt, _ = pair_files
     rc = main(["match", str(src), str(tgt), "-o", str(tmp_path / "m.txt"), "--k-init", "600", "--k-final", "600"])
     assert_user_error(rc, capsys, "--k-init 600", "GiB")
+
+
+def test_rotations_flag_needs_a_model(tmp_path, capsys):
+    from torchfmap.cli import main
+
+    a = tmp_path / "a.off"
+    import trimesh
+
+    trimesh.creation.icosphere(2).export(a)
+    rc = main(["match", str(a), str(a), "-o", str(tmp_path / "m.txt"), "--rotations", "8"])
+    assert rc != 0
+    assert "--rotations 8" in capsys.readouterr().err

@@ -36,3 +36,17 @@ def test_classical_check_rescues_a_failed_pair(faust_dir: Path):
     # Whichever the check keeps must be a good map: the model's own map here is not.
     assert err < 0.05, (res.method, res.scores, err)
     assert res.method == ("classical" if res.scores["classical"] < res.scores["model"] else "model")
+
+
+def test_rotation_search_rescues_a_pose_the_network_misreads(faust_dir: Path):
+    """081 -> 088: the shipped network maps it badly as given (28.5 with ZoomOut, measured); with
+    088 turned about the up axis, well (1.2). The search must find such an orientation by itself."""
+    a, b = "tr_reg_081", "tr_reg_088"
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    plain = match_with_model(sa, sb, "pretrained", zoomout_to=100, zoomout_step=5)
+    searched = match_with_model(sa, sb, "pretrained", zoomout_to=100, zoomout_step=5, rotations=8)
+    e_plain, e_search = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p, ca, cb)])[0].mean() for r in (plain, searched))
+    assert e_plain > 0.1 and e_search < 0.03, (e_plain, e_search)
+    with pytest.raises(ValueError, match="rotations > 1 needs zoomout_to"):
+        match_with_model(sa, sb, "pretrained", rotations=8)

@@ -145,6 +145,10 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help="use a learned model (torchfmap.learned) instead of the classical pipeline")
     g.add_argument("--finetune-steps", type=int, metavar="N", default=0,
                    help="with --model: steps of per-pair test-time fine-tuning of the unsupervised loss (default 0)")
+    g.add_argument("--rotations", type=int, metavar="N", default=1,
+                   help="with --model: test-time search over N orientations of each shape about the up (y) axis, "
+                        "the candidates compared by ||C^T C - I|| after ZoomOut (default 1: none; 8 rescues the "
+                        "poses the shipped model misreads)")
     g.add_argument("--with-classical", action="store_true",
                    help="with --model: also run the classical pipeline and keep the map closer to an isometry "
                         "(smaller ||C^T C - I||); slower, far fewer failed pairs")
@@ -275,10 +279,14 @@ def _run_match(source, target, args: argparse.Namespace, matcher=None):
     """(p2p [n_source], timings, info) with the classical pipeline or, with --model, a learned one;
     ``info``: what produced the map and the candidates' scores, when the matcher says."""
     kwargs = _match_kwargs(args)
+    rotations = getattr(args, "rotations", 1)
+    if rotations < 1 or (rotations > 1 and (args.model is None or args.refine != "zoomout")):
+        raise CLIError(f"--rotations {rotations}: needs N >= 1, and N > 1 needs --model with ZoomOut refinement")
     if args.model is not None:
         # The learned path refines with ZoomOut to --k-final when --refine zoomout (the default).
         kwargs.update(zoomout_to=args.k_final if args.refine == "zoomout" else None, zoomout_step=args.step,
-                      finetune_steps=getattr(args, "finetune_steps", 0), with_classical=getattr(args, "with_classical", False))
+                      finetune_steps=getattr(args, "finetune_steps", 0), with_classical=getattr(args, "with_classical", False),
+                      rotations=getattr(args, "rotations", 1))
         fn = matcher or _learned_matcher()
         params = inspect.signature(fn).parameters
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):

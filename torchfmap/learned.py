@@ -10,6 +10,7 @@ centred and scaled to unit area first, exactly as in training.
 """
 from __future__ import annotations
 
+import math
 import os
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Any
 import torch
 
 from .fmap.convert import adjoint_fmap_to_pointmap
+from .fmap.quality import orthogonality_error
 from .fmap.refine import zoomout
 from .gradients import diffusion_operators
 from .pipeline import MatchResult, step_timer
@@ -81,6 +83,34 @@ def _features(net_module, side: dict) -> torch.Tensor:
         return net_module.features(side)
 
 
+def _rotated_side(side: dict, angle: float, axis: int) -> dict:
+    """``side`` with its xyz input turned by ``angle`` about ``axis``; the operators are intrinsic
+    and stay as they are, exactly as in the training augmentation."""
+    c, s_ = math.cos(angle), math.sin(angle)
+    i, j = [a for a in range(3) if a != axis]
+    R = torch.eye(3, dtype=side["feat"].dtype, device=side["feat"].device)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s_, s_, c
+    feat = side["feat"]
+    return {**side, "feat": torch.cat([feat[..., :3] @ R.T, feat[..., 3:]], -1)}
+
+
+def _rotation_candidates(net, x, y, fx, fy, k, rotations, up_axis, phi_x, phi_y, mass_y, keep: int = 2) -> list[torch.Tensor]:
+    """The unrotated ``C`` and the ``keep`` best-scoring maps with one shape rotated (see ``rotations``)."""
+    from .training.datamodule import _axis
+
+    axis = _axis(up_axis)
+    scored = []
+    for which in ("x", "y"):
+        for step in range(1, rotations):
+            angle = 2 * math.pi * step / rotations
+            cx = _features(net, _rotated_side(x, angle, axis)) if which == "x" else fx
+            cy = _features(net, _rotated_side(y, angle, axis)) if which == "y" else fy
+            C = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
+            scored.append((orthogonality_error(adjoint_fmap_to_pointmap(C, phi_x, phi_y), phi_x, phi_y, mass_y), C))
+    scored.sort(key=lambda sc: sc[0])
+    return [net.fmaps(fx, fy, x, y, k=k, both=False)[0]] + [C for _, C in scored[:keep]]
+
+
 def match_with_model(
     source: Shape,
     target: Shape,
@@ -93,6 +123,8 @@ def match_with_model(
     zoomout_step: int = 1,
     zoomout_samples: int | None = 1500,
     with_classical: bool = False,
+    rotations: int = 1,
+    up_axis: int | str = "y",
     cache: bool = True,
     verbose: bool = False,
 ) -> MatchResult:
@@ -117,6 +149,15 @@ def match_with_model(
             its training data, the classical solve on near-symmetric flips), and the score tells
             which failed: on 43 FAUST_r test pairs the mean error went from 8.8 to 3.6. Costs the
             classical pipeline's time (the bases come from the cache the model already filled).
+        rotations: test-time search over the input's orientation (networks on xyz input; needs
+            ``zoomout_to``). The network also runs with each shape in turn rotated by multiples of
+            ``360°/rotations`` about ``up_axis``. The two candidates with the smallest
+            :func:`~torchfmap.fmap.quality.orthogonality_error` of their point maps, and the
+            unrotated map, are refined by ZoomOut. The refined map with the smallest error is kept.
+            The shipped model is not rotation invariant, despite its training augmentation, and
+            fails on the test scans in pose 8 as given: with ``rotations=8``, the mean error over
+            43 FAUST_r test pairs went from 8.10 to 2.68, at about 3 s a pair. ``1``: no search.
+        up_axis: ``"x"``, ``"y"`` (FAUST) or ``"z"``, or 0–2.
         cache: use the disk cache for the operators and bases.
         verbose: print each step and its time.
 
@@ -167,12 +208,17 @@ def match_with_model(
             opt.step()
         net.eval()
         t = tick("finetune", t)
+    if rotations > 1 and not zoomout_to:
+        raise ValueError("rotations > 1 needs zoomout_to: the candidate orientations are compared after ZoomOut")
     fx, fy = _features(net, x), _features(net, y)
     t = tick("features", t)
+    ev_x, ev_y, mass_y = x["evecs"][0], y["evecs"][0], y["mass"][0]
     with torch.no_grad():
         C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
-    t = tick("fmap", t)
-    ev_x, ev_y, mass_y = x["evecs"][0], y["evecs"][0], y["mass"][0]
+        candidates = [C]
+        if rotations > 1 and hp.input != "wks":
+            candidates = _rotation_candidates(net, x, y, fx, fy, k, int(rotations), up_axis, ev_x[:, :k], ev_y[:, :k], mass_y)
+    t = tick("fmap" if len(candidates) == 1 else "rotations", t)
     if zoomout_to:
         if zoomout_to > k_eig:
             bx, by = compute_basis(X, zoomout_to, cache=cache, dtype=dtype, device=device), compute_basis(Y, zoomout_to, cache=cache, dtype=dtype, device=device)
@@ -181,7 +227,13 @@ def match_with_model(
         if zoomout_samples is not None and zoomout_samples < min(X.n_verts, Y.n_verts):
             samples = (torch.as_tensor(farthest_point_sampling(X.verts, zoomout_samples), device=device),
                        torch.as_tensor(farthest_point_sampling(Y.verts, zoomout_samples), device=device))
-        C, p2p = zoomout(C, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, samples=samples, return_p2p=True)
+        best = None
+        for cand in candidates:
+            Cz, pz = zoomout(cand, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, samples=samples, return_p2p=True)
+            score = orthogonality_error(pz, ev_x[:, : int(zoomout_to)], ev_y[:, : int(zoomout_to)], mass_y) if len(candidates) > 1 else 0.0
+            if best is None or score < best[0]:
+                best = (score, Cz, pz)
+        C, p2p = best[1], best[2]
     else:
         p2p = adjoint_fmap_to_pointmap(C, ev_x[:, :k], ev_y[:, :k])
     t = tick("refine" if zoomout_to else "pointmap", t)
