@@ -19,11 +19,10 @@ from typing import Any
 import torch
 
 from .fmap.convert import adjoint_fmap_to_pointmap
-from .fmap.quality import orthogonality_error
+from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import zoomout
 from .gradients import diffusion_operators
-from .pipeline import MatchResult, step_timer
-from .sampling import farthest_point_sampling
+from .pipeline import MatchResult, match_shapes, step_timer, zoomout_sample_sets
 from .shape import Shape
 from .spectral import compute_basis
 
@@ -86,29 +85,25 @@ def _features(net_module, side: dict) -> torch.Tensor:
 def _rotated_side(side: dict, angle: float, axis: int) -> dict:
     """``side`` with its xyz input turned by ``angle`` about ``axis``; the operators are intrinsic
     and stay as they are, exactly as in the training augmentation."""
-    c, s_ = math.cos(angle), math.sin(angle)
-    i, j = [a for a in range(3) if a != axis]
-    R = torch.eye(3, dtype=side["feat"].dtype, device=side["feat"].device)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s_, s_, c
+    from .training.datamodule import axis_rotation
+
     feat = side["feat"]
+    R = axis_rotation(angle, axis, dtype=feat.dtype, device=feat.device)
     return {**side, "feat": torch.cat([feat[..., :3] @ R.T, feat[..., 3:]], -1)}
 
 
-def _rotation_candidates(net, x, y, fx, fy, k, rotations, up_axis, phi_x, phi_y, mass_y, keep: int = 2) -> list[torch.Tensor]:
+def _rotation_candidates(net, x, y, fx, fy, C, k, rotations, axis, phi_x, phi_y, mass_y, keep: int = 2) -> list[torch.Tensor]:
     """The unrotated ``C`` and the ``keep`` best-scoring maps with one shape rotated (see ``rotations``)."""
-    from .training.datamodule import _axis
-
-    axis = _axis(up_axis)
     scored = []
     for which in ("x", "y"):
         for step in range(1, rotations):
             angle = 2 * math.pi * step / rotations
             cx = _features(net, _rotated_side(x, angle, axis)) if which == "x" else fx
             cy = _features(net, _rotated_side(y, angle, axis)) if which == "y" else fy
-            C = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
-            scored.append((orthogonality_error(adjoint_fmap_to_pointmap(C, phi_x, phi_y), phi_x, phi_y, mass_y), C))
+            Cr = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
+            scored.append((orthogonality_error(adjoint_fmap_to_pointmap(Cr, phi_x, phi_y), phi_x, phi_y, mass_y), Cr))
     scored.sort(key=lambda sc: sc[0])
-    return [net.fmaps(fx, fy, x, y, k=k, both=False)[0]] + [C for _, C in scored[:keep]]
+    return [C] + [Cr for _, Cr in scored[:keep]]
 
 
 def match_with_model(
@@ -165,7 +160,7 @@ def match_with_model(
         :class:`~torchfmap.pipeline.MatchResult`: ``p2p`` ``[n_source]`` target vertex of each
         source vertex, ``fmap`` ``C_xy`` (X = target, Y = source), ``timings``.
     """
-    from .training.datamodule import make_side
+    from .training.datamodule import _axis, make_side
 
     timings: dict[str, float] = {}
     tick = step_timer(timings, verbose)
@@ -217,31 +212,26 @@ def match_with_model(
         C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
         candidates = [C]
         if rotations > 1 and hp.input != "wks":
-            candidates = _rotation_candidates(net, x, y, fx, fy, k, int(rotations), up_axis, ev_x[:, :k], ev_y[:, :k], mass_y)
+            candidates = _rotation_candidates(net, x, y, fx, fy, C, k, int(rotations), _axis(up_axis),
+                                              ev_x[:, :k], ev_y[:, :k], mass_y)
     t = tick("fmap" if len(candidates) == 1 else "rotations", t)
     if zoomout_to:
         if zoomout_to > k_eig:
             bx, by = compute_basis(X, zoomout_to, cache=cache, dtype=dtype, device=device), compute_basis(Y, zoomout_to, cache=cache, dtype=dtype, device=device)
             ev_x, ev_y, mass_y = bx.evecs, by.evecs, by.mass
-        samples = None
-        if zoomout_samples is not None and zoomout_samples < min(X.n_verts, Y.n_verts):
-            samples = (torch.as_tensor(farthest_point_sampling(X.verts, zoomout_samples), device=device),
-                       torch.as_tensor(farthest_point_sampling(Y.verts, zoomout_samples), device=device))
-        best = None
-        for cand in candidates:
-            Cz, pz = zoomout(cand, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, samples=samples, return_p2p=True)
-            score = orthogonality_error(pz, ev_x[:, : int(zoomout_to)], ev_y[:, : int(zoomout_to)], mass_y) if len(candidates) > 1 else 0.0
-            if best is None or score < best[0]:
-                best = (score, Cz, pz)
-        C, p2p = best[1], best[2]
+        samples = zoomout_sample_sets(X, Y, zoomout_samples, device=device)
+        refined = [zoomout(c, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, samples=samples, return_p2p=True)
+                   for c in candidates]
+        best = 0
+        if len(refined) > 1:
+            kz = int(zoomout_to)
+            best, _ = select_pointmap([pz for _, pz in refined], ev_x[:, :kz], ev_y[:, :kz], mass_y)
+        C, p2p = refined[best]
     else:
         p2p = adjoint_fmap_to_pointmap(C, ev_x[:, :k], ev_y[:, :k])
     t = tick("refine" if zoomout_to else "pointmap", t)
     p2p, C, method, scores = p2p.cpu(), C.detach(), "model", {}
     if with_classical:
-        from .fmap.quality import select_pointmap
-        from .pipeline import match_shapes
-
         classical = match_shapes(source, target, cache=cache)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
         bx, by = compute_basis(X, k_s, cache=cache), compute_basis(Y, k_s, cache=cache)

@@ -52,6 +52,15 @@ def step_timer(timings: dict[str, float], verbose: bool = False):
     return tick
 
 
+def zoomout_sample_sets(X: Shape, Y: Shape, n: int | None, device: torch.device | str | None = None):
+    """``(idx_x, idx_y)`` farthest-point samples of ``n`` vertices for sampled ZoomOut, or ``None``
+    when ``n`` is ``None`` or not smaller than both shapes."""
+    if n is None or n >= min(X.n_verts, Y.n_verts):
+        return None
+    return (torch.as_tensor(farthest_point_sampling(X.verts, n), device=device),
+            torch.as_tensor(farthest_point_sampling(Y.verts, n), device=device))
+
+
 def spectral_descriptors(basis: SpectralBasis, kind: str = "wks", n_descr: int = 100, step: int = 5) -> torch.Tensor:
     """Descriptors ``[n, ⌈n_descr/step⌉]`` (``"wks"``, ``"hks"`` or ``"wks+hks"``), each column scaled to unit M-norm."""
     parts = []
@@ -135,10 +144,7 @@ def match_shapes(
                    w_dcomm=w_dcomm, dcomm_ops=dcomm, w_orient=w_orient, orient_ops=orient)
     t = tick("solve", t)
     if refine == "zoomout":
-        samples = None
-        if zoomout_samples is not None and zoomout_samples < min(X.n_verts, Y.n_verts):
-            samples = (torch.as_tensor(farthest_point_sampling(X.verts, zoomout_samples)),
-                       torch.as_tensor(farthest_point_sampling(Y.verts, zoomout_samples)))
+        samples = zoomout_sample_sets(X, Y, zoomout_samples)
         C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_final, step, samples=samples, return_p2p=True)
     elif refine == "icp":
         C = icp_refine(C, bx0.evecs, by0.evecs, icp_iters)

@@ -81,18 +81,22 @@ def input_features(kind: str, xyz: torch.Tensor, wks_feat: torch.Tensor | None =
     raise ValueError(f"unknown input {kind!r} (expected one of {INPUTS})")
 
 
+def axis_rotation(angle: float, axis: int, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> torch.Tensor:
+    """The ``[3, 3]`` rotation by ``angle`` (radians) about coordinate axis ``axis`` (0–2)."""
+    c, s = math.cos(angle), math.sin(angle)
+    i, j = [ax for ax in range(3) if ax != axis]
+    R = torch.eye(3, dtype=dtype, device=device)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
 def random_rotation(mode: str, up_axis: int = 2, generator: torch.Generator | None = None) -> torch.Tensor:
     """A random ``[3, 3]`` rotation: ``"up"`` about the up axis (uniform angle), ``"so3"`` uniform
     over SO(3), ``"none"`` the identity."""
     if mode in (None, "none", False):
         return torch.eye(3, dtype=torch.float64)
     if mode == "up":
-        a = float(torch.rand((), generator=generator, dtype=torch.float64)) * 2 * math.pi
-        c, s = math.cos(a), math.sin(a)
-        i, j = [ax for ax in range(3) if ax != up_axis]
-        R = torch.eye(3, dtype=torch.float64)
-        R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-        return R
+        return axis_rotation(float(torch.rand((), generator=generator, dtype=torch.float64)) * 2 * math.pi, up_axis)
     if mode == "so3":
         q = torch.randn(4, generator=generator, dtype=torch.float64)
         q = q / q.norm()
