@@ -13,6 +13,14 @@ target sharing its geodesic solves.
 """
 from __future__ import annotations
 
+import os
+
+# One BLAS/OpenMP thread for both methods unless the caller says otherwise: on the shared 2-core
+# machine pyFM's multi-threaded scipy calls oversubscribed the CPU and ran ~6x slower per pair.
+# Must be set before numpy (and torch) are imported.
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import json
 import sys

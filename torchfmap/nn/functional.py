@@ -58,9 +58,7 @@ def regularized_fmap_pair(
 
 def _logits(feat_y: torch.Tensor, feat_x: torch.Tensor, tau: float | torch.Tensor, mask_x: torch.Tensor | None) -> torch.Tensor:
     # Cosine similarity of normalised features: bounded logits make the temperature meaningful.
-    fy = torch.nn.functional.normalize(feat_y, dim=-1)
-    fx = torch.nn.functional.normalize(feat_x, dim=-1)
-    logits = fy @ fx.transpose(-1, -2) / tau
+    logits = _scaled_features(feat_y, tau) @ torch.nn.functional.normalize(feat_x, dim=-1).transpose(-1, -2)
     if mask_x is not None:
         logits = logits.masked_fill(~mask_x[..., None, :], float("-inf"))
     return logits
@@ -108,8 +106,15 @@ def soft_pointmap(
     return P
 
 
-def _apply_chunk(fy: torch.Tensor, fx: torch.Tensor, f_x: torch.Tensor, tau: torch.Tensor, mask_x: torch.Tensor | None) -> torch.Tensor:
-    logits = fy @ fx.transpose(-1, -2) / tau
+def _scaled_features(feat: torch.Tensor, tau: float | torch.Tensor) -> torch.Tensor:
+    """Unit-norm rows divided by ``tau``. Dividing the ``[n, d]`` features rather than the
+    ``[n_y, n_x]`` logits saves several full passes over the n² matrix (the division and, for a
+    learnable temperature, its backward), which dominated the dense soft map's time."""
+    return torch.nn.functional.normalize(feat, dim=-1) / tau
+
+
+def _apply_chunk(fy: torch.Tensor, fx: torch.Tensor, f_x: torch.Tensor, mask_x: torch.Tensor | None) -> torch.Tensor:
+    logits = fy @ fx.transpose(-1, -2)
     if mask_x is not None:
         logits = logits.masked_fill(~mask_x[..., None, :], float("-inf"))
     return torch.softmax(logits, dim=-1) @ f_x
@@ -136,17 +141,16 @@ def soft_pointmap_apply(
         mask_x, mask_y: ``[B, n]`` booleans of real (unpadded) vertices, as in :func:`soft_pointmap`:
             padded columns get no mass, padded rows are zero.
     """
-    fy = torch.nn.functional.normalize(feat_y, dim=-1)
+    fy = _scaled_features(feat_y, torch.as_tensor(tau, dtype=feat_y.dtype, device=feat_y.device))
     fx = torch.nn.functional.normalize(feat_x, dim=-1)
-    tau_t = torch.as_tensor(tau, dtype=fy.dtype, device=fy.device)
-    need_ckpt = torch.is_grad_enabled() and (fy.requires_grad or fx.requires_grad or f_x.requires_grad or tau_t.requires_grad)
+    need_ckpt = torch.is_grad_enabled() and (fy.requires_grad or fx.requires_grad or f_x.requires_grad)
     outs = []
     for s in range(0, fy.shape[-2], chunk):
         part = fy[..., s : s + chunk, :]
         if need_ckpt:
-            outs.append(checkpoint(_apply_chunk, part, fx, f_x, tau_t, mask_x, use_reentrant=False))
+            outs.append(checkpoint(_apply_chunk, part, fx, f_x, mask_x, use_reentrant=False))
         else:
-            outs.append(_apply_chunk(part, fx, f_x, tau_t, mask_x))
+            outs.append(_apply_chunk(part, fx, f_x, mask_x))
     out = torch.cat(outs, dim=-2)
     return out if mask_y is None else out * mask_y[..., :, None]
 

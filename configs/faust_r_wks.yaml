@@ -1,0 +1,49 @@
+# FAUST_r (remeshed FAUST, ~5k vertices): the standard learning split, train 000-079, validate on
+# ordered pairs of 080-099 (a seeded subset of 20 pairs during training; evaluate all 380 after).
+# Sized for <= 2 h on the 2-core development CPU: ~15 min of precomputation (100 shapes, k_eig 128,
+# 2 processes; much less when the bases are cached), then 0.7-1.3 s per step with one thread
+# (depending on the machine's load): 4000 steps in 50-90 min.
+name: faust_r_wks
+seed: 0
+out: runs/faust_r_wks
+threads: 1
+validate_before: true
+data:
+  dataset: ../shared/data/FAUST_r       # relative to the working directory (the repository root)
+  train: {start: 0, stop: 80, format: "tr_reg_{:03d}"}
+  val: {start: 80, stop: 100, format: "tr_reg_{:03d}"}
+  n_val_pairs: 20
+  val_points: 1000                      # evenly spaced ground-truth rows of the 5000 (speed)
+  k_eig: 128
+  input: wks                            # intrinsic: invariant to rotations of the input
+  n_wks: 128
+  augment: {rotation: up, up_axis: y, scale: 0.1}
+  num_workers: 2
+model:
+  network: diffusionnet
+  width: 128
+  n_blocks: 4
+  out_channels: 256
+  dropout: false
+  k: 50
+  lam: 1.0e-3
+  mask: resolvent
+  w_bij: 1.0
+  w_orth: 1.0
+  w_lap: 0.0
+  w_couple: 1.0
+  tau: 0.07
+  n_soft: 1500                          # vertices per shape for the soft coupling term
+  lr: 1.0e-3
+  scheduler: cosine
+  lr_min_factor: 0.05
+trainer:
+  max_steps: 4000
+  val_check_interval: 250
+  log_every_n_steps: 10
+  accelerator: cpu
+  devices: 1
+  strategy: auto                        # e.g. ddp with devices: 2, or {name: ddp, process_group_backend: gloo}
+  num_nodes: 1
+  deterministic: true
+  progress_bar_refresh: 50
