@@ -10,7 +10,10 @@ runs after one warm-up for the full step and for its parts, each forward + backw
 - soft coupling: both soft functional maps + coupling loss, on all vertices and on ``--n-soft``
   sampled vertices per shape.
 
-    python benchmarks/training.py [--runs 5] [--threads 2,1] [--k 50] [--n-soft 2000] [--synthetic]
+    python benchmarks/training.py [--runs 5] [--threads 2,1] [--precision 32,bf16] [--k 50] [--n-soft 2000] [--synthetic]
+
+``--precision bf16`` runs the network under ``torch.autocast(bfloat16)``, as Lightning's
+``trainer.precision: bf16-mixed`` does (the spectral heads stay float32 inside the module).
 
 Timings on a shared machine depend on its load, which is printed with the table.
 """
@@ -71,6 +74,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", default="2,1", help="comma-separated torch thread counts")
+    ap.add_argument("--precision", default="32", help="comma-separated: 32 and/or bf16 (autocast)")
     ap.add_argument("--k", type=int, default=50)
     ap.add_argument("--k-eig", type=int, default=128)
     ap.add_argument("--width", type=int, default=128)
@@ -91,8 +95,12 @@ def main() -> None:
     print(f"pair: {label}, {shapes[0].n_verts} / {shapes[1].n_verts} vertices; DiffusionNet width {args.width}, "
           f"{args.blocks} blocks, {args.out_channels} out, input {args.input}, k_eig {args.k_eig}, k {args.k}")
     rows = []
-    for threads in [int(t) for t in args.threads.split(",")]:
+    configs = [(int(t), p) for t in args.threads.split(",") for p in args.precision.split(",")]
+    for threads, precision in configs:
+        if precision not in ("32", "bf16"):
+            raise SystemExit(f"--precision: expected 32 or bf16, got {precision!r}")
         torch.set_num_threads(threads)
+        cast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
         torch.manual_seed(0)
         res = {}
         for n_soft in (None, args.n_soft):
@@ -101,17 +109,19 @@ def main() -> None:
             opt = torch.optim.Adam(m.parameters(), 1e-3)
 
             def step():
-                loss, _ = m.compute_loss(batch)
+                with cast:
+                    loss, _ = m.compute_loss(batch)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
 
             res[f"full step (n_soft={n_soft or 'all'})"] = median_time(step, args.runs)
-        with torch.no_grad():
-            fx0, fy0 = m.features(x), m.features(y)
+        with torch.no_grad(), cast:
+            fx0, fy0 = m.features(x).float(), m.features(y).float()
 
         def network():
-            fx, fy = m.features(x), m.features(y)
+            with cast:
+                fx, fy = m.features(x), m.features(y)
             (fx.sum() + fy.sum()).backward()
 
         def fmap_solve():
@@ -132,14 +142,14 @@ def main() -> None:
         res["fmap solve fwd+bwd"] = median_time(fmap_solve, args.runs)
         res["soft coupling (all vertices)"] = median_time(soft(None), args.runs)
         res[f"soft coupling (n_soft={args.n_soft})"] = median_time(soft(args.n_soft), args.runs)
-        rows.append((threads, res))
+        rows.append((f"{threads} thr {precision}", res))
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     names = list(rows[0][1])
     w = max(len(n) for n in names)
     print(f"\nmedian of {args.runs} runs (s); load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs")
-    print(f"{'':<{w}s} " + " ".join(f"{f'{t} thr':>9s}" for t, _ in rows))
+    print(f"{'':<{w}s} " + " ".join(f"{t:>12s}" for t, _ in rows))
     for n in names:
-        print(f"{n:<{w}s} " + " ".join(f"{r[n]:9.3f}" for _, r in rows))
+        print(f"{n:<{w}s} " + " ".join(f"{r[n]:12.3f}" for _, r in rows))
 
 
 if __name__ == "__main__":

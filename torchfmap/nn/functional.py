@@ -143,7 +143,8 @@ def soft_pointmap_apply(
     """
     fy = _scaled_features(feat_y, torch.as_tensor(tau, dtype=feat_y.dtype, device=feat_y.device))
     fx = torch.nn.functional.normalize(feat_x, dim=-1)
-    need_ckpt = torch.is_grad_enabled() and (fy.requires_grad or fx.requires_grad or f_x.requires_grad)
+    # One chunk: checkpointing would only recompute the forward, the memory bound is the same.
+    need_ckpt = fy.shape[-2] > chunk and torch.is_grad_enabled() and (fy.requires_grad or fx.requires_grad or f_x.requires_grad)
     outs = []
     for s in range(0, fy.shape[-2], chunk):
         part = fy[..., s : s + chunk, :]

@@ -63,6 +63,13 @@ class CachedGeodesics:
         return row
 
 
+def _full_precision(t: torch.Tensor):
+    """Autocast off for the spectral heads. Mixed precision (``trainer.precision: bf16-mixed``)
+    is meant for the network's matmuls; bf16 spectral coefficients (8 mantissa bits) would make the
+    k × k regularised systems and the soft maps' n² logits inaccurate."""
+    return torch.autocast(t.device.type, enabled=False)
+
+
 class FMapModule(L.LightningModule):
     """Feature network + regularised functional maps + unsupervised losses.
 
@@ -102,7 +109,7 @@ class FMapModule(L.LightningModule):
         w_couple: float = 1.0,
         tau: float = 0.07,
         n_soft: int | None = None,
-        soft_chunk: int = 1024,
+        soft_chunk: int = 2048,
         lr: float = 1e-3,
         weight_decay: float = 0.0,
         scheduler: str = "cosine",
@@ -133,12 +140,14 @@ class FMapModule(L.LightningModule):
     def fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, k: int | None = None, both: bool = True):
         """``(C_xy, C_yx)`` ``[1, k, k]`` (or ``C_xy`` alone with ``both=False``) from features."""
         k = self.hparams.k if k is None else k
-        cx = spectral_projection(feat_x, x["evecs"][..., :k], x["mass"])
-        cy = spectral_projection(feat_y, y["evecs"][..., :k], y["mass"])
-        ex, ey = x["evals"][..., :k], y["evals"][..., :k]
-        if both:
-            return regularized_fmap_pair(cx, cy, ex, ey, self.hparams.lam, self.hparams.mask)
-        return regularized_fmap(cx, cy, ex, ey, self.hparams.lam, self.hparams.mask)
+        with _full_precision(feat_x):
+            feat_x, feat_y = feat_x.to(x["evecs"].dtype), feat_y.to(y["evecs"].dtype)
+            cx = spectral_projection(feat_x, x["evecs"][..., :k], x["mass"])
+            cy = spectral_projection(feat_y, y["evecs"][..., :k], y["mass"])
+            ex, ey = x["evals"][..., :k], y["evals"][..., :k]
+            if both:
+                return regularized_fmap_pair(cx, cy, ex, ey, self.hparams.lam, self.hparams.mask)
+            return regularized_fmap(cx, cy, ex, ey, self.hparams.lam, self.hparams.mask)
 
     def _subsample(self, n: int) -> torch.Tensor | None:
         m = self.hparams.n_soft
@@ -160,8 +169,10 @@ class FMapModule(L.LightningModule):
                 m = m * (total / m.sum(-1, keepdim=True))  # the sample stands for the whole surface
             sides.append((feat, ev, m))
         (fx, ex, mx), (fy, ey, my) = sides
-        C_soft_xy = soft_fmap(fy, fx, ex, ey, my, tau, chunk=chunk)
-        C_soft_yx = soft_fmap(fx, fy, ey, ex, mx, tau, chunk=chunk)
+        with _full_precision(fx):
+            fx, fy = fx.to(ex.dtype), fy.to(ey.dtype)
+            C_soft_xy = soft_fmap(fy, fx, ex, ey, my, tau, chunk=chunk)
+            C_soft_yx = soft_fmap(fx, fy, ey, ex, mx, tau, chunk=chunk)
         return C_soft_xy, C_soft_yx
 
     def compute_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
