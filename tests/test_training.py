@@ -118,6 +118,33 @@ def test_resume_continues_from_its_step(tmp_cache, tmp_path):
     assert steps and min(steps) >= 6
 
 
+def test_stop_at_step_keeps_the_full_schedule(tmp_cache, tmp_path):
+    # Stopped at step 6 of a 20-step cosine run: the learning rate at the stop must be the full
+    # schedule's (not yet at its floor), and the run must end at the first validation past 6.
+    cfg = smoke_config("trainer.max_steps=20", "trainer.val_check_interval=3", "stop_at_step=5",
+                       "model.scheduler=cosine", "model.lr_min_factor=0.1")
+    s = fit(cfg, out=tmp_path / "run", quiet=True)
+    assert s["global_step"] == 6
+    lrs = [v for _, v in logged(s, "lr-Adam")]
+    lr0 = cfg["model"]["lr"]
+    assert lrs and lrs[-1] > 0.5 * lr0  # a 6-step cosine schedule would be near 0.1 * lr0 here
+
+
+def test_bf16_mixed_training_step(tmp_cache, tmp_path):
+    # Mixed precision for the network; the spectral heads stay float32 (finite maps, a valid step).
+    s = fit(smoke_config("trainer.max_steps=4", "trainer.val_check_interval=4", "trainer.precision=bf16-mixed"),
+            out=tmp_path / "run", quiet=True)
+    assert s["global_step"] == 4 and s["skipped_steps"] == 0 and np.isfinite(s["val_geo_err"])
+    m, batch = s["module"], None
+    dm = smoke_datamodule()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        fx, fy = m.features(batch["x"]), m.features(batch["y"])
+        C_xy, C_yx = m.fmaps(fx, fy, batch["x"], batch["y"])
+    assert fx.dtype == torch.bfloat16 and C_xy.dtype == torch.float32 and torch.isfinite(C_xy).all()
+
+
 @pytest.mark.ddp
 def test_ddp_cpu_two_processes(tmp_cache, tmp_path):
     out = tmp_path / "ddp"

@@ -1,4 +1,5 @@
-"""Callbacks: a one-line report per validation (for logs that outlive the progress bar)."""
+"""Callbacks: a one-line report per validation (for logs that outlive the progress bar), and an
+early stop at a given step that keeps the schedule of the full run (for recipe comparisons)."""
 from __future__ import annotations
 
 import json
@@ -9,7 +10,7 @@ from typing import Any
 
 import lightning as L
 
-__all__ = ["TrainingReport"]
+__all__ = ["TrainingReport", "StopAtStep"]
 
 
 class TrainingReport(L.Callback):
@@ -76,3 +77,19 @@ class TrainingReport(L.Callback):
                 fh.write(json.dumps(rec) + "\n")
         self._losses.clear()
         self._t_last, self._step_last = time.perf_counter(), step
+
+
+class StopAtStep(L.Callback):
+    """Stops fitting after the first validation at or past ``step``.
+
+    Unlike a smaller ``max_steps``, the learning-rate schedule stays that of the full run, so a
+    recipe stopped at step N is comparable with the full run's validation at step N.
+    """
+
+    def __init__(self, step: int) -> None:
+        super().__init__()
+        self.step = int(step)
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.sanity_checking and trainer.state.fn == "fit" and trainer.global_step >= self.step:
+            trainer.should_stop = True

@@ -98,7 +98,7 @@ def build(cfg: Mapping[str, Any], out: str | os.PathLike):
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, TQDMProgressBar
     from lightning.pytorch.loggers import CSVLogger
 
-    from .callbacks import TrainingReport
+    from .callbacks import StopAtStep, TrainingReport
     from .datamodule import PairDataModule
     from .module import FMapModule
 
@@ -127,6 +127,8 @@ def build(cfg: Mapping[str, Any], out: str | os.PathLike):
         save_top_k=1, save_last=True, auto_insert_metric_name=False,
     )
     callbacks = [ckpt, report, LearningRateMonitor(logging_interval="step")]
+    if cfg.get("stop_at_step"):
+        callbacks.append(StopAtStep(int(cfg["stop_at_step"])))
     if refresh > 0:
         callbacks.append(TQDMProgressBar(refresh_rate=refresh))
     trainer = L.Trainer(
