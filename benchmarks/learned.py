@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """A trained model on the FAUST_r test protocol: all 380 ordered pairs of 080–099.
 
-    python benchmarks/learned.py [--model pretrained] [--every N] [--out runs/bench/learned.jsonl]
+    python benchmarks/learned.py [--model pretrained] [--every N] [--no-classical] [--finetune N] [--out runs/bench/learned.jsonl]
 
 For every pair (source → target), in one run and on the same maps:
 
@@ -51,6 +51,9 @@ def main() -> int:
     ap.add_argument("--k-final", type=int, default=100)
     ap.add_argument("--rotations", type=int, default=1,
                     help="N > 1: only the row 'network + ZoomOut, rotation search' (match_with_model(rotations=N))")
+    ap.add_argument("--finetune", type=int, default=0,
+                    help="add a row: N steps of per-pair unsupervised fine-tuning, then ZoomOut")
+    ap.add_argument("--no-classical", action="store_true", help="only the network rows (no classical map, no check)")
     ap.add_argument("--out", default="runs/bench/learned.jsonl", help="per-pair results; an existing file is resumed")
     args = ap.parse_args()
     data = Path(args.data)
@@ -70,13 +73,15 @@ def main() -> int:
     out = Path(args.out)
     done = load_results(out, lambda r: (r["source"], r["target"]))
     geo_name = geo = None
+    finetuned = f"network + fine-tune {args.finetune} + ZoomOut"
     with open(out, "a") as log:
         for a, b in sorted(pair_list, key=lambda p: p[1]):
             if (a, b) in done:
                 continue
             sa, sb = shapes[a], shapes[b]
             secs, maps = {}, {}
-            methods = METHODS if args.rotations <= 1 else (ROTATION,)
+            methods = (ROTATION,) if args.rotations > 1 else METHODS[:2] if args.no_classical else METHODS
+            methods = (*methods, finetuned) if args.finetune > 0 else methods
             best, scores = 0, []
             if args.rotations > 1:
                 t = time.perf_counter()
@@ -89,6 +94,11 @@ def main() -> int:
                 t = time.perf_counter()
                 maps["network + ZoomOut"] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5).p2p
                 secs["network + ZoomOut"] = time.perf_counter() - t
+            if args.finetune > 0:
+                t = time.perf_counter()
+                maps[finetuned] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5, finetune_steps=args.finetune).p2p
+                secs[finetuned] = time.perf_counter() - t
+            if args.rotations <= 1 and not args.no_classical:
                 t = time.perf_counter()
                 maps["classical"] = match_shapes(sa, sb).p2p
                 secs["classical"] = time.perf_counter() - t
@@ -102,7 +112,8 @@ def main() -> int:
             if geo_name != b:
                 geo_name, geo = b, GeodesicDistances(sb, memo=True)
             errs = evaluate_pairs({b: (sb, geo)}, [(b, maps[m], corr[a], corr[b]) for m in methods])
-            r = {"source": a, "target": b, "kept": ["network + ZoomOut", "classical"][best] if args.rotations <= 1 else ROTATION, "scores": scores,
+            kept = ROTATION if args.rotations > 1 else ["network + ZoomOut", "classical"][best]
+            r = {"source": a, "target": b, "kept": kept, "scores": scores,
                  "error": {m: 100 * float(e.mean()) for m, e in zip(methods, errs)}, "seconds": secs}
             done[(a, b)] = r
             log.write(json.dumps(r) + "\n")
@@ -112,11 +123,11 @@ def main() -> int:
     print(f"\nmodel: {args.model}; {len(res)} pairs\n")
     print("| method | mean error ×100 | median | pairs above 10 | s / pair |")
     print("|---|---|---|---|---|")
-    for m in [m for m in (*METHODS, ROTATION) if all(m in r["error"] for r in res)]:
+    for m in [m for m in (*METHODS, ROTATION, finetuned) if all(m in r["error"] for r in res)]:
         e = np.array([r["error"][m] for r in res])
         s = np.array([r["seconds"][m] for r in res])
         print(f"| {m} | {e.mean():.2f} | {np.median(e):.2f} | {int((e > 10).sum())} | {s.mean():.2f} |")
-    if args.rotations <= 1:
+    if args.rotations <= 1 and not args.no_classical:
         kept = sum(r["kept"] == "classical" for r in res)
         print(f"\nthe check kept the classical map on {kept} of {len(res)} pairs")
     return 0
