@@ -65,15 +65,24 @@ class _RowwiseSolve(torch.autograd.Function):
         H = torch.empty((*batch, ky, kx, kx), dtype=R.dtype, device=R.device)
         H.copy_(G.unsqueeze(-3).expand_as(H))
         H.diagonal(dim1=-2, dim2=-1).add_(lamD)
-        L, info = torch.linalg.cholesky_ex(H)
-        if bool((info > 0).any()):
-            # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU, as before.
-            LU, piv = torch.linalg.lu_factor(H)
-            C = torch.linalg.lu_solve(LU, piv, R.unsqueeze(-1)).squeeze(-1)
-            ctx.factor = ("lu", LU, piv)
+        on_cpu = H.device.type == "cpu" and H.dtype in (torch.float32, torch.float64)
+        U = _potrf_upper_cpu(H) if on_cpu else None
+        if U is not None:
+            C = _chol_solve_upper(U, R)
+            ctx.factor = ("chol_u", U)
         else:
-            C = _chol_solve(L, R)
-            ctx.factor = ("chol", L)
+            L, info = (None, None) if on_cpu else torch.linalg.cholesky_ex(H)
+            if L is None or bool((info > 0).any()):
+                # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU.
+                H = torch.empty_like(H)
+                H.copy_(G.unsqueeze(-3).expand_as(H))  # the CPU factorisation overwrote H
+                H.diagonal(dim1=-2, dim2=-1).add_(lamD)
+                LU, piv = torch.linalg.lu_factor(H)
+                C = torch.linalg.lu_solve(LU, piv, R.unsqueeze(-1)).squeeze(-1)
+                ctx.factor = ("lu", LU, piv)
+            else:
+                C = _chol_solve(L, R)
+                ctx.factor = ("chol", L)
         ctx.save_for_backward(G, lamD, C)
         return C
 
@@ -84,6 +93,8 @@ class _RowwiseSolve(torch.autograd.Function):
             Gam = _RowwiseSolve.apply(G, grad_C, lamD)  # H symmetric: H⁻ᵀ = H⁻¹
         elif ctx.factor[0] == "chol":
             Gam = _chol_solve(ctx.factor[1], grad_C)
+        elif ctx.factor[0] == "chol_u":
+            Gam = _chol_solve_upper(ctx.factor[1], grad_C)
         else:
             # lu_solve(adjoint=True) solves Hᵀ x = g: exact even if H is only symmetric up to rounding.
             Gam = torch.linalg.lu_solve(ctx.factor[1], ctx.factor[2], grad_C.unsqueeze(-1), adjoint=True).squeeze(-1)
@@ -106,6 +117,34 @@ def _chol_solve(L: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """
     y = torch.linalg.solve_triangular(L, R.unsqueeze(-1), upper=False)
     return torch.linalg.solve_triangular(L, y.transpose(-1, -2), upper=False, left=False).squeeze(-2)
+
+
+def _potrf_upper_cpu(H: torch.Tensor) -> torch.Tensor | None:
+    """In-place Cholesky of the C-contiguous symmetric ``H`` ``[..., k, k]`` on the CPU: returns
+    ``H`` holding ``U`` (``Uᵀ U = H``) in its upper triangle, or ``None`` if a matrix is not
+    numerically positive definite (``H`` is then overwritten).
+
+    LAPACK ``potrf`` per matrix, called on the transposed (Fortran-ordered) view, which is the
+    same symmetric matrix: no copy, and the other triangle is left as it is.
+    ``torch.linalg.cholesky`` copies each matrix to column-major order and then zeroes the other
+    triangle, which together took as long as the factorisation itself at k = 200.
+    """
+    from scipy.linalg import lapack
+
+    a = H.numpy().reshape(-1, H.shape[-1], H.shape[-1])
+    potrf = lapack.get_lapack_funcs("potrf", (a,))
+    for i in range(a.shape[0]):
+        _, info = potrf(a[i].T, lower=1, overwrite_a=1, clean=0)
+        if info != 0:
+            return None
+    return H
+
+
+def _chol_solve_upper(U: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Rows of ``R`` ``[..., k_y, k_x]`` solved against ``Uᵀ U`` (only the upper triangle of ``U``
+    ``[..., k_y, k_x, k_x]`` is read)."""
+    y = torch.linalg.solve_triangular(U, R.unsqueeze(-2), upper=True, left=False)  # yᵀ = rᵀ U⁻¹
+    return torch.linalg.solve_triangular(U, y.transpose(-1, -2), upper=True).squeeze(-1)
 
 
 def _sum_to(x: torch.Tensor, shape: torch.Size) -> torch.Tensor:
