@@ -39,6 +39,7 @@ model:
   lr_min_factor: 0.05
 trainer:
   max_steps: 4000
+  gradient_clip_val: 1.0e+4             # gradient norm; typical norms are 3e3-7e3: only spikes are clipped
   val_check_interval: 250
   log_every_n_steps: 10
   accelerator: cpu

@@ -59,12 +59,7 @@ class _RowwiseSolve(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, G: torch.Tensor, R: torch.Tensor, lamD: torch.Tensor) -> torch.Tensor:
-        ky, kx = R.shape[-2], R.shape[-1]
-        batch = torch.broadcast_shapes(G.shape[:-2], R.shape[:-2], lamD.shape[:-2])
-        # empty + copy_ is several times faster than clone() of the expanded view
-        H = torch.empty((*batch, ky, kx, kx), dtype=R.dtype, device=R.device)
-        H.copy_(G.unsqueeze(-3).expand_as(H))
-        H.diagonal(dim1=-2, dim2=-1).add_(lamD)
+        H = _systems(G, R, lamD)
         on_cpu = H.device.type == "cpu" and H.dtype in (torch.float32, torch.float64)
         U = _potrf_upper_cpu(H) if on_cpu else None
         if U is not None:
@@ -73,11 +68,9 @@ class _RowwiseSolve(torch.autograd.Function):
         else:
             L, info = (None, None) if on_cpu else torch.linalg.cholesky_ex(H)
             if L is None or bool((info > 0).any()):
-                # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU.
-                H = torch.empty_like(H)
-                H.copy_(G.unsqueeze(-3).expand_as(H))  # the CPU factorisation overwrote H
-                H.diagonal(dim1=-2, dim2=-1).add_(lamD)
-                LU, piv = torch.linalg.lu_factor(H)
+                # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU
+                # (on new systems: the CPU factorisation overwrote H).
+                LU, piv = torch.linalg.lu_factor(_systems(G, R, lamD) if on_cpu else H)
                 C = torch.linalg.lu_solve(LU, piv, R.unsqueeze(-1)).squeeze(-1)
                 ctx.factor = ("lu", LU, piv)
             else:
@@ -109,6 +102,17 @@ class _RowwiseSolve(torch.autograd.Function):
         return gG, gR, gD
 
 
+def _systems(G: torch.Tensor, R: torch.Tensor, lamD: torch.Tensor) -> torch.Tensor:
+    """The ``[..., k_y, k_x, k_x]`` matrices ``G + diag(lamD[..., i, :])``, C-contiguous."""
+    ky, kx = R.shape[-2], R.shape[-1]
+    batch = torch.broadcast_shapes(G.shape[:-2], R.shape[:-2], lamD.shape[:-2])
+    # empty + copy_ is several times faster than clone() of the expanded view
+    H = torch.empty((*batch, ky, kx, kx), dtype=R.dtype, device=R.device)
+    H.copy_(G.unsqueeze(-3).expand_as(H))
+    H.diagonal(dim1=-2, dim2=-1).add_(lamD)
+    return H
+
+
 def _chol_solve(L: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """Rows of ``R`` ``[..., k_y, k_x]`` solved against ``L Lᵀ`` (``L`` ``[..., k_y, k_x, k_x]``).
 
@@ -134,9 +138,11 @@ def _potrf_upper_cpu(H: torch.Tensor) -> torch.Tensor | None:
     a = H.numpy().reshape(-1, H.shape[-1], H.shape[-1])
     potrf = lapack.get_lapack_funcs("potrf", (a,))
     for i in range(a.shape[0]):
-        _, info = potrf(a[i].T, lower=1, overwrite_a=1, clean=0)
+        c, info = potrf(a[i].T, lower=1, overwrite_a=1, clean=0)
         if info != 0:
             return None
+        if not np.shares_memory(c, a[i]):  # f2py made a copy after all: write the factor back
+            a[i].T[...] = c
     return H
 
 
