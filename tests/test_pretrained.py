@@ -10,7 +10,9 @@ import torchfmap as tfm
 from torchfmap.eval import evaluate_pairs
 from torchfmap.learned import PRETRAINED_DIR, load_model, match_with_model
 
-pytestmark = pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r.ckpt").exists(), reason="no shipped model in this build")
+pytestmark = pytest.mark.skipif(
+    not all((PRETRAINED_DIR / f).exists() for f in ("faust_r.ckpt", "faust_r_xyz.ckpt")), reason="no shipped models in this build"
+)
 
 
 def test_pretrained_maps_a_test_pair(faust_dir: Path):
@@ -21,16 +23,16 @@ def test_pretrained_maps_a_test_pair(faust_dir: Path):
     res = match_with_model(sa, sb, model, zoomout_to=100, zoomout_step=5)
     assert res.p2p.shape == (sa.n_verts,) and res.p2p.min() >= 0 and res.p2p.max() < sb.n_verts
     err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
-    assert err < 0.03  # measured 1.09 (×100) for this pair with the shipped (step-8000) model
+    assert err < 0.03  # measured 1.06 (×100) for this pair with the shipped WKS model
 
 
 def test_classical_check_rescues_a_failed_pair(faust_dir: Path):
-    """098 -> 080: the shipped network maps it badly (error 27.7 with ZoomOut, measured with the
-    step-8000 model), the classical pipeline well (1.4): the check must end with a good map."""
+    """098 -> 080: the shipped xyz network maps it badly (error 27.7 with ZoomOut, measured), the
+    classical pipeline well (1.4): the check must end with a good map."""
     a, b = "tr_reg_098", "tr_reg_080"
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
-    res = match_with_model(sa, sb, "pretrained", zoomout_to=100, zoomout_step=5, with_classical=True)
+    res = match_with_model(sa, sb, "faust_r_xyz", zoomout_to=100, zoomout_step=5, with_classical=True)
     assert set(res.scores) == {"model", "classical"}
     err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
     # Whichever the check keeps must be a good map: the model's own map here is not.
@@ -39,14 +41,33 @@ def test_classical_check_rescues_a_failed_pair(faust_dir: Path):
 
 
 def test_rotation_search_rescues_a_pose_the_network_misreads(faust_dir: Path):
-    """081 -> 088: the shipped network maps it badly as given (28.5 with ZoomOut, measured); with
+    """081 -> 088: the shipped xyz network maps it badly as given (28.5 with ZoomOut, measured); with
     088 turned about the up axis, well (1.2). The search must find such an orientation by itself."""
     a, b = "tr_reg_081", "tr_reg_088"
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
-    plain = match_with_model(sa, sb, "pretrained", zoomout_to=100, zoomout_step=5)
-    searched = match_with_model(sa, sb, "pretrained", zoomout_to=100, zoomout_step=5, rotations=8)
+    plain = match_with_model(sa, sb, "faust_r_xyz", zoomout_to=100, zoomout_step=5)
+    searched = match_with_model(sa, sb, "faust_r_xyz", zoomout_to=100, zoomout_step=5, rotations=8)
     e_plain, e_search = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p, ca, cb)])[0].mean() for r in (plain, searched))
     assert e_plain > 0.1 and e_search < 0.03, (e_plain, e_search)
     with pytest.raises(ValueError, match="rotations > 1 needs zoomout_to"):
-        match_with_model(sa, sb, "pretrained", rotations=8)
+        match_with_model(sa, sb, "faust_r_xyz", rotations=8)
+
+
+def test_pretrained_is_rotation_invariant(faust_dir: Path):
+    """The recommended model reads WKS, so an arbitrary rigid motion of the input changes nothing
+    (measured: 2.51 as given and turned, ×100; the xyz model's error on this pose-8 pair ranges
+    from 1.6 to 54 with the input's rotation)."""
+    from scipy.spatial.transform import Rotation
+
+    a, b = "tr_reg_098", "tr_reg_080"
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    R = Rotation.from_euler("xyz", [40, 110, -65], degrees=True).as_matrix()
+    turned = tfm.Shape(sa.verts @ R.T + np.array([0.3, -1.0, 2.0]), sa.faces, name=a + "_turned")
+    errs = []
+    for src in (sa, turned):
+        res = match_with_model(src, sb, "pretrained")
+        errs.append(evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean())
+    assert errs[0] < 0.05, errs
+    assert abs(errs[1] - errs[0]) < 0.002, errs

@@ -142,13 +142,14 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mask", default=d["mask"], choices=["difference", "resolvent"],
                    help=f"Laplacian commutativity mask (default {d['mask']})")
     g.add_argument("--model", default=None, metavar="NAME_OR_PATH",
-                   help="use a learned model (torchfmap.learned) instead of the classical pipeline")
+                   help="use a learned model instead of the classical pipeline: 'pretrained' (shipped, WKS input), "
+                        "'faust_r_xyz' (shipped, xyz input) or a checkpoint from train.py")
     g.add_argument("--finetune-steps", type=int, metavar="N", default=0,
                    help="with --model: steps of per-pair test-time fine-tuning of the unsupervised loss (default 0)")
     g.add_argument("--rotations", type=int, metavar="N", default=1,
                    help="with --model: test-time search over N orientations of each shape about the up (y) axis, "
-                        "the candidates compared by ||C^T C - I|| after ZoomOut (default 1: none; 8 rescues the "
-                        "poses the shipped model misreads)")
+                        "the candidates compared by ||C^T C - I|| after ZoomOut (default 1: none; for xyz-input models "
+                        "such as faust_r_xyz, whose maps depend on the input's orientation; ignored for WKS input)")
     g.add_argument("--with-classical", action="store_true",
                    help="with --model: also run the classical pipeline and keep the map closer to an isometry "
                         "(smaller ||C^T C - I||); slower, far fewer failed pairs")

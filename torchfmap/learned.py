@@ -29,7 +29,9 @@ from .spectral import compute_basis
 __all__ = ["load_model", "match_with_model", "PRETRAINED_DIR"]
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
-_PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt"}
+# "pretrained" is the recommended model; "faust_r_xyz" is the earlier xyz-input model, kept because
+# it is not rotation invariant (what the test-time orientation search is for).
+_PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt", "faust_r_xyz": "faust_r_xyz.ckpt"}
 _LOADED: dict[tuple[str, float], Any] = {}
 
 
@@ -37,8 +39,10 @@ def load_model(name_or_path: Any, map_location: str | torch.device = "cpu"):
     """A trained :class:`~torchfmap.training.FMapModule` in eval mode.
 
     Args:
-        name_or_path: ``"pretrained"`` (the model shipped in ``torchfmap/pretrained/faust_r.ckpt``,
-            if this build has one), a checkpoint path written by ``train.py``, or a module (returned as is).
+        name_or_path: ``"pretrained"`` (= ``"faust_r"``: the model shipped in
+            ``torchfmap/pretrained/faust_r.ckpt``, WKS input), ``"faust_r_xyz"`` (the shipped
+            xyz-input model), a checkpoint path written by ``train.py`` (or its folder, for its
+            ``last.ckpt``), or a module (returned as is).
         map_location: device to load the weights on.
 
     Raises:
