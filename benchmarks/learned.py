@@ -74,14 +74,14 @@ def main() -> int:
     done = load_results(out, lambda r: (r["source"], r["target"]))
     geo_name = geo = None
     finetuned = f"network + fine-tune {args.finetune} + ZoomOut"
+    methods = (ROTATION,) if args.rotations > 1 else METHODS[:2] if args.no_classical else METHODS
+    methods = (*methods, finetuned) if args.finetune > 0 else methods
     with open(out, "a") as log:
         for a, b in sorted(pair_list, key=lambda p: p[1]):
             if (a, b) in done:
                 continue
             sa, sb = shapes[a], shapes[b]
             secs, maps = {}, {}
-            methods = (ROTATION,) if args.rotations > 1 else METHODS[:2] if args.no_classical else METHODS
-            methods = (*methods, finetuned) if args.finetune > 0 else methods
             best, scores = 0, []
             if args.rotations > 1:
                 t = time.perf_counter()

@@ -287,7 +287,7 @@ def _run_match(source, target, args: argparse.Namespace, matcher=None):
         # The learned path refines with ZoomOut to --k-final when --refine zoomout (the default).
         kwargs.update(zoomout_to=args.k_final if args.refine == "zoomout" else None, zoomout_step=args.step,
                       finetune_steps=getattr(args, "finetune_steps", 0), with_classical=getattr(args, "with_classical", False),
-                      rotations=getattr(args, "rotations", 1))
+                      rotations=rotations)
         fn = matcher or _learned_matcher()
         params = inspect.signature(fn).parameters
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):

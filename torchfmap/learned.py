@@ -153,9 +153,10 @@ def match_with_model(
             ``360°/rotations`` about ``up_axis``. The two candidates with the smallest
             :func:`~torchfmap.fmap.quality.orthogonality_error` of their point maps, and the
             unrotated map, are refined by ZoomOut. The refined map with the smallest error is kept.
-            The shipped model is not rotation invariant, despite its training augmentation, and
-            fails on the test scans in pose 8 as given: with ``rotations=8``, the mean error over
-            43 FAUST_r test pairs went from 8.10 to 2.68, at about 3 s a pair. ``1``: no search.
+            The shipped xyz model (``"faust_r_xyz"``) is not rotation invariant, despite its
+            training augmentation, and fails on the test scans in pose 8 as given: with
+            ``rotations=8``, its mean error over 43 FAUST_r test pairs went from 8.10 to 2.68, at
+            about 3 s a pair. WKS-input models (``"pretrained"``) ignore it. ``1``: no search.
         up_axis: ``"x"``, ``"y"`` (FAUST) or ``"z"``, or 0–2.
         cache: use the disk cache for the operators and bases.
         verbose: print each step and its time.

@@ -60,22 +60,21 @@ class _RowwiseSolve(torch.autograd.Function):
     @staticmethod
     def forward(ctx, G: torch.Tensor, R: torch.Tensor, lamD: torch.Tensor) -> torch.Tensor:
         H = _systems(G, R, lamD)
-        on_cpu = H.device.type == "cpu" and H.dtype in (torch.float32, torch.float64)
-        U = _potrf_upper_cpu(H) if on_cpu else None
-        if U is not None:
-            C = _chol_solve_upper(U, R)
-            ctx.factor = ("chol_u", U)
-        else:
-            L, info = (None, None) if on_cpu else torch.linalg.cholesky_ex(H)
-            if L is None or bool((info > 0).any()):
-                # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU
-                # (on new systems: the CPU factorisation overwrote H).
-                LU, piv = torch.linalg.lu_factor(_systems(G, R, lamD) if on_cpu else H)
-                C = torch.linalg.lu_solve(LU, piv, R.unsqueeze(-1)).squeeze(-1)
-                ctx.factor = ("lu", LU, piv)
+        factor = None
+        if H.device.type == "cpu" and H.dtype in (torch.float32, torch.float64):
+            if _potrf_upper_cpu(H) is not None:
+                factor = ("chol_u", H)
             else:
-                C = _chol_solve(L, R)
-                ctx.factor = ("chol", L)
+                H = _systems(G, R, lamD)  # the failed in-place factorisation overwrote H
+        else:
+            L, info = torch.linalg.cholesky_ex(H)
+            if not bool((info > 0).any()):
+                factor = ("chol", L)
+        if factor is None:
+            # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU.
+            factor = ("lu", *torch.linalg.lu_factor(H))
+        C = _factor_solve(factor, R)
+        ctx.factor = factor
         ctx.save_for_backward(G, lamD, C)
         return C
 
@@ -84,13 +83,8 @@ class _RowwiseSolve(torch.autograd.Function):
         G, lamD, C = ctx.saved_tensors
         if torch.is_grad_enabled():
             Gam = _RowwiseSolve.apply(G, grad_C, lamD)  # H symmetric: H⁻ᵀ = H⁻¹
-        elif ctx.factor[0] == "chol":
-            Gam = _chol_solve(ctx.factor[1], grad_C)
-        elif ctx.factor[0] == "chol_u":
-            Gam = _chol_solve_upper(ctx.factor[1], grad_C)
         else:
-            # lu_solve(adjoint=True) solves Hᵀ x = g: exact even if H is only symmetric up to rounding.
-            Gam = torch.linalg.lu_solve(ctx.factor[1], ctx.factor[2], grad_C.unsqueeze(-1), adjoint=True).squeeze(-1)
+            Gam = _factor_solve(ctx.factor, grad_C, adjoint=True)
         gG = gR = gD = None
         if ctx.needs_input_grad[0]:
             gG = -(Gam.transpose(-1, -2) @ C)
@@ -100,6 +94,20 @@ class _RowwiseSolve(torch.autograd.Function):
         if ctx.needs_input_grad[2]:
             gD = _sum_to(-(Gam * C), lamD.shape)
         return gG, gR, gD
+
+
+def _factor_solve(factor: tuple, R: torch.Tensor, adjoint: bool = False) -> torch.Tensor:
+    """Rows of ``R`` ``[..., k_y, k_x]`` solved against the factorised systems (``adjoint``: ``Hᵀ``).
+
+    The Cholesky factors are of symmetric matrices, so only LU distinguishes ``H`` from ``Hᵀ``:
+    ``lu_solve(adjoint=True)`` stays exact even if ``H`` is only symmetric up to rounding.
+    """
+    kind = factor[0]
+    if kind == "chol_u":
+        return _chol_solve_upper(factor[1], R)
+    if kind == "chol":
+        return _chol_solve(factor[1], R)
+    return torch.linalg.lu_solve(factor[1], factor[2], R.unsqueeze(-1), adjoint=adjoint).squeeze(-1)
 
 
 def _systems(G: torch.Tensor, R: torch.Tensor, lamD: torch.Tensor) -> torch.Tensor:
