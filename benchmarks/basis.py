@@ -3,7 +3,9 @@
 
 For each mesh, in the same run, times
 
-* ``torchfmap.eigensolver.eigsh_smallest(W, mass, k)`` and
+* ``torchfmap.eigensolver.eigsh_smallest(W, mass, k, coords=verts)`` (what ``compute_basis``
+  runs: nested-dissection ordering), the same with SuperLU's COLAMD ordering (``coords=None``),
+  and
 * ``scipy.sparse.linalg.eigsh(W, k, sp.diags(mass), sigma=-0.01)``
 
 on the same cotangent stiffness ``W`` and lumped mass, and prints a markdown table with the seconds
@@ -81,12 +83,15 @@ def faust_meshes(faust: Path) -> list[Shape]:
 
 def bench(shape: Shape, k: int, repeat: int) -> dict:
     W, mass = laplacian_and_mass(shape)
-    t_ours, t_scipy, c_ours, c_scipy = [], [], [], []
+    t_ours, t_scipy, c_ours, c_scipy, t_colamd = [], [], [], [], []
     for _ in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
-        ev, phi = eigsh_smallest(W, mass, k)
+        ev, phi = eigsh_smallest(W, mass, k, coords=shape.verts)
         t_ours.append(time.perf_counter() - t0)
         c_ours.append(time.process_time() - c0)
+        t0 = time.perf_counter()
+        eigsh_smallest(W, mass, k)
+        t_colamd.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
         ev_s, phi_s = spla.eigsh(W, k, sp.diags(mass), sigma=-0.01)
         t_scipy.append(time.perf_counter() - t0)
@@ -99,6 +104,7 @@ def bench(shape: Shape, k: int, repeat: int) -> dict:
         "n": shape.n_verts,
         "t_ours": min(t_ours),
         "t_scipy": min(t_scipy),
+        "t_colamd": min(t_colamd),
         "c_ours": min(c_ours),
         "c_scipy": min(c_scipy),
         "res_ours": float(relative_residuals(W, mass, ev, phi).max()),
@@ -136,20 +142,20 @@ def main(argv: list[str] | None = None) -> None:
         flush=True,
     )
     header = (
-        "| mesh | vertices | torchfmap (s) | scipy (s) | speed-up | torchfmap CPU (s) | scipy CPU (s) | "
+        "| mesh | vertices | torchfmap (s) | scipy (s) | speed-up | same with COLAMD (s) | torchfmap CPU (s) | scipy CPU (s) | "
         "CPU speed-up | max rel. residual torchfmap | max rel. residual scipy | max rel. Δλ |"
     )
     rows = []
     for s in meshes:
         r = bench(s, args.k, args.repeat)
         rows.append(
-            f"| {r['name']} | {r['n']} | {r['t_ours']:.2f} | {r['t_scipy']:.2f} | {r['t_scipy'] / r['t_ours']:.2f}× | "
+            f"| {r['name']} | {r['n']} | {r['t_ours']:.2f} | {r['t_scipy']:.2f} | {r['t_scipy'] / r['t_ours']:.2f}× | {r['t_colamd']:.2f} | "
             f"{r['c_ours']:.2f} | {r['c_scipy']:.2f} | {r['c_scipy'] / r['c_ours']:.2f}× | {r['res_ours']:.1e} | {r['res_scipy']:.1e} | {r['dlam']:.1e} |"
         )
         print(f"  done: {rows[-1]}", flush=True)
     print()
     print(header)
-    print("|" + "---|" * 11)
+    print("|" + "---|" * 12)
     print("\n".join(rows))
 
 

@@ -9,7 +9,8 @@ import scipy.sparse.linalg as spla
 import torch
 
 from torchfmap import Shape, compute_basis, laplacian_and_mass, load_shape
-from torchfmap.eigensolver import eigsh_smallest, relative_residuals
+from torchfmap.eigensolver import _shifted_solver, eigsh_smallest, relative_residuals
+from torchfmap.ordering import nested_dissection
 
 # Unit sphere: λ = l(l+1) with multiplicity 2l+1; l = 0..4 gives exactly 25 eigenvalues.
 SPHERE_25 = np.concatenate([np.full(2 * l + 1, l * (l + 1.0)) for l in range(5)])
@@ -169,11 +170,12 @@ def test_fem_sphere_spectrum(sphere_spectra):
 
 
 
+@pytest.mark.parametrize("ordering", ["colamd", "nested-dissection"])
 @pytest.mark.parametrize("mass, k", [("fem", 25), ("lumped", 50)])
-def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k):
+def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k, ordering):
     s = make_icosphere(4)
     W, M = laplacian_and_mass(s, mass=mass)
-    ev, _ = eigsh_smallest(W, M, k)
+    ev, _ = eigsh_smallest(W, M, k, coords=s.verts if ordering == "nested-dissection" else None)
     Mm = sp.diags(M) if isinstance(M, np.ndarray) else M
     # Dense reference: scipy's own eigsh(sigma=...) sometimes drops a copy of a repeated eigenvalue
     # here (seen once with FEM mass: 4 copies of a 5-fold one), a dense solve never does.
@@ -215,3 +217,35 @@ def test_faust_matches_scipy(faust_dir):
     ev = b.evals.numpy()
     np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-8)
     assert abs(ev[0] - ref[0]) <= 1e-8 * ref[1]
+
+
+def test_nested_dissection_ordering_cuts_fill(make_icosphere):
+    s = make_icosphere(5)  # 10242 vertices
+    W, M = laplacian_and_mass(s)
+    A = (W + 1e-3 * sp.diags(M)).tocsc()
+    perm = nested_dissection(A, s.verts)
+    np.testing.assert_array_equal(np.sort(perm), np.arange(s.n_verts))
+    colamd = spla.splu(A)
+    nd = spla.splu(A[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    assert nd.L.nnz + nd.U.nnz < 0.8 * (colamd.L.nnz + colamd.U.nnz)
+    with pytest.raises(ValueError, match="coords has 3 rows"):
+        nested_dissection(A, s.verts[:3])
+
+
+def test_nested_dissection_solver_matches_colamd(make_bumpy_sphere):
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ev_nd, phi_nd = eigsh_smallest(W, M, 30, coords=s.verts)
+    ev, phi = eigsh_smallest(W, M, 30)
+    np.testing.assert_allclose(ev_nd[1:], ev[1:], rtol=1e-10)
+    assert relative_residuals(W, M, ev_nd, phi_nd).max() < 1e-8
+
+
+def test_shifted_solver_falls_back_to_pivoting_when_not_spd(make_icosphere):
+    s = make_icosphere(3)
+    W, M = laplacian_and_mass(s)
+    A = (W - 5.0 * sp.diags(M)).tocsc()  # between eigenvalues 2 and 6: indefinite
+    solve = _shifted_solver(A, s.verts, spd=True)
+    b = np.random.default_rng(0).standard_normal(s.n_verts)
+    x = solve(b)
+    assert np.linalg.norm(A @ x - b) < 1e-8 * np.linalg.norm(b) * np.abs(A).max() * s.n_verts

@@ -3,8 +3,9 @@
 Shift-invert Lanczos (ARPACK) on the symmetrically scaled standard problem
 ``M^-½ W M^-½ ψ = λ ψ`` with one sparse LU factorisation of ``W + σM``. Compared with
 ``eigsh(W, k, M, sigma=...)`` this drops ARPACK's B-inner products and its generalized-mode
-bookkeeping. On a quiet machine this measured 1.2–1.6× faster than the scipy call at 5k–80k
-vertices; under load the two are at parity (``benchmarks/basis.py``). A smaller Lanczos basis
+bookkeeping, and, given vertex positions, factorises in a geometric nested-dissection order
+(:mod:`torchfmap.ordering`) without pivoting (``W + σM`` is SPD), which halves the factors' fill
+at 50k vertices (``benchmarks/basis.py`` has the timings). A smaller Lanczos basis
 (``ncv ≈ 1.6k``) was faster still but lost copies of repeated eigenvalues on symmetric meshes, and
 a block Krylov variant with BLAS-3 orthogonalisation needed about twice as many solves.
 """
@@ -14,6 +15,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
+from .ordering import nested_dissection
 
 __all__ = ["eigsh_smallest", "relative_residuals"]
 
@@ -40,6 +43,7 @@ def eigsh_smallest(
     *,
     tol: float = 1e-12,
     sigma: float | None = None,
+    coords: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` with ``W`` symmetric PSD and ``M`` SPD.
 
@@ -50,6 +54,8 @@ def eigsh_smallest(
         tol: ARPACK's relative accuracy of the Ritz values of the shift-inverted operator.
         sigma: shift, default ``1e-2 / trace(M)`` (below the first non-zero eigenvalue of any
             connected surface, whatever its units; eigenvalues scale as 1/area).
+        coords: ``[n, 3]`` vertex positions: factorise in nested-dissection order (faster; the
+            result is the same to rounding). ``None``: SuperLU's COLAMD ordering.
 
     Returns:
         ``evals`` ``[k]`` ascending (units: 1/area) and ``evecs`` ``[n, k]``, M-orthonormal,
@@ -66,15 +72,10 @@ def eigsh_smallest(
         return evals, _fix_signs(evecs)
     if sigma is None:
         sigma = 1e-2 / float(Msp.diagonal().sum())
-    lu = spla.splu((W + sigma * Msp).tocsc())
+    solve = _shifted_solver(W + sigma * Msp, coords, spd=sigma > 0)
     if diag_mass:
         d = np.sqrt(M)
-        op = spla.LinearOperator(
-            (n, n),
-            matvec=lambda x: d * lu.solve(d * x),
-            matmat=lambda X: d[:, None] * lu.solve(np.asfortranarray(d[:, None] * X)),
-            dtype=np.float64,
-        )
+        op = spla.LinearOperator((n, n), matvec=lambda x: d * solve(d * x), dtype=np.float64)
         # A seeded random start makes runs repeatable. It must not be an eigenvector (the constant
         # mode would be): Lanczos from an invariant subspace silently loses repeated eigenvalues.
         v0 = np.random.default_rng(0).standard_normal(n)
@@ -83,12 +84,38 @@ def eigsh_smallest(
     else:
         mu, evecs = spla.eigsh(
             W.tocsc(), k, Msp.tocsc(), sigma=-sigma, tol=tol, v0=np.random.default_rng(0).standard_normal(n),
-            OPinv=spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64),
+            OPinv=spla.LinearOperator((n, n), matvec=solve, dtype=np.float64),
         )
         mu = 1.0 / (mu + sigma)
     evals = 1.0 / mu - sigma
     order = np.argsort(evals)
     return evals[order], _fix_signs(evecs[:, order])
+
+
+def _shifted_solver(A: sp.spmatrix, coords: np.ndarray | None, spd: bool):
+    """``x ↦ A⁻¹ x`` for vectors ``[n]``, by one sparse LU factorisation of ``A``."""
+    if coords is None:
+        return spla.splu(sp.csc_matrix(A)).solve
+    perm = nested_dissection(A, coords)
+    Ap = sp.csr_matrix(A)[perm][:, perm].tocsc()
+    # An SPD matrix needs no pivoting, and without it SuperLU keeps the symmetric ordering.
+    lu = None
+    if spd:
+        try:
+            lu = spla.splu(Ap, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        except RuntimeError:  # an exactly zero pivot: not SPD after all
+            lu = None
+        if lu is not None and not np.all(lu.U.diagonal() > 0):  # not SPD (e.g. a negative potential)
+            lu = None
+    if lu is None:
+        lu = spla.splu(Ap, permc_spec="NATURAL")
+
+    def solve(b: np.ndarray) -> np.ndarray:
+        x = np.empty_like(b)
+        x[perm] = lu.solve(b[perm])
+        return x
+
+    return solve
 
 
 def _fix_signs(evecs: np.ndarray) -> np.ndarray:

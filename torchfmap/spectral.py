@@ -85,7 +85,7 @@ def _solve(shape: Shape, k: int, laplacian: str, mass: str, potential: np.ndarra
         # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.
         Mdiag = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
         W = (W + sp.diags(Mdiag * potential)).tocsr()
-    evals, evecs = eigsh_smallest(W, M, k)
+    evals, evecs = eigsh_smallest(W, M, k, coords=np.asarray(shape.verts))
     lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
     return evals, evecs, lumped
 
