@@ -122,7 +122,9 @@ def bench_regularized(n: int, d: int, ks, dtype, repeat: int, lam: float = 1e-3)
         dc = max(float((r_ours[i] - r_loop[i]).abs().max()) for i in range(2)) / scale_c
         dg = float((r_ours[2] - r_loop[2]).abs().max()) / scale_g
         t_ours = best_time(lambda: run(ours), repeat)
-        t_lu = best_time(lambda: run(lu), repeat)
+        # torch's batched CPU LU returns bad pivots or hangs with several threads at k >~ 150
+        # (pytorch#142815), so the previous implementation is only timed where it works.
+        t_lu = best_time(lambda: run(lu), repeat) if torch.get_num_threads() == 1 or k < 150 else float("nan")
         t_loop = best_time(lambda: run(loop), max(1, repeat // 2))
         rows.append(
             f"| {k} | {t_ours:.4f} | {t_lu:.4f} | {t_loop:.4f} | {t_loop / t_ours:.1f}× | {t_lu / t_ours:.1f}× | {dc:.1e} | {dg:.1e} |"

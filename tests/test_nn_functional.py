@@ -222,6 +222,24 @@ def test_solve_rowwise_non_positive_definite_fallback():
     assert gradcheck(lambda a, b: solve_rowwise(a, b, D, lam), (A, Bc))
 
 
+def test_solve_rowwise_lu_fallback_large_k_two_threads():
+    """The LU fallback at k = 160 with two threads (torch's batched CPU LU breaks there: pytorch#142815)."""
+    g = gen(13)
+    k, d = 160, 240
+    A = rand(1, k, d, g=g).float()
+    Bc = rand(1, k, d, g=g).float()
+    D = torch.rand(1, k, k, generator=g, dtype=f64).float() + 0.5
+    lam = -2.0 * float(torch.linalg.eigvalsh(A[0].double() @ A[0].double().T).max())  # indefinite: LU
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        C = solve_rowwise(A, Bc, D, lam)
+    finally:
+        torch.set_num_threads(threads)
+    ref = rowwise_reference(A[0].double().numpy(), Bc[0].double().numpy(), D[0].double().numpy(), lam)
+    np.testing.assert_allclose(C[0].double().numpy(), ref, rtol=2e-3, atol=2e-3 * np.abs(ref).max())
+
+
 def test_regularized_fmap_float32_matches_float64():
     g = gen(13)
     cx, cy = rand(2, 30, 64, g=g), rand(2, 20, 64, g=g)

@@ -72,7 +72,7 @@ class _RowwiseSolve(torch.autograd.Function):
                 factor = ("chol", L)
         if factor is None:
             # Not numerically SPD (e.g. fewer descriptors than k_x and a zero mask entry): LU.
-            factor = ("lu", *torch.linalg.lu_factor(H))
+            factor = ("lu", *_lu_factor(H))
         C = _factor_solve(factor, R)
         ctx.factor = factor
         ctx.save_for_backward(G, lamD, C)
@@ -94,6 +94,18 @@ class _RowwiseSolve(torch.autograd.Function):
         if ctx.needs_input_grad[2]:
             gD = _sum_to(-(Gam * C), lamD.shape)
         return gG, gR, gD
+
+
+def _lu_factor(H: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.linalg.lu_factor`` of ``[..., k, k]``. On the CPU one matrix at a time: the batched
+    MKL path returns invalid pivots or hangs with several threads and k ≳ 150 (pytorch#142815)."""
+    if H.device.type != "cpu" or H.dim() == 2:
+        return torch.linalg.lu_factor(H)
+    flat = H.reshape(-1, *H.shape[-2:])
+    parts = [torch.linalg.lu_factor(h) for h in flat]
+    LU = torch.stack([p[0] for p in parts]).reshape(H.shape)
+    piv = torch.stack([p[1] for p in parts]).reshape(*H.shape[:-1])
+    return LU, piv
 
 
 def _factor_solve(factor: tuple, R: torch.Tensor, adjoint: bool = False) -> torch.Tensor:
