@@ -6,7 +6,7 @@
 For every pair (source → target), in one run and on the same maps:
 
 * ``network``: the model's functional map (k = the model's k), adjoint point-map extraction;
-* ``network + ZoomOut``: then ZoomOut to k = 100 in steps of 5 (on 1500 samples, final step at
+* ``network + ZoomOut``: then ZoomOut to ``zoomout_size(k)`` (100 for k = 50, 200 for k = 128) in steps of 5 (on 1500 samples, final step at
   full resolution) — what ``torchfmap match --model`` does by default;
 * ``classical``: :func:`torchfmap.pipeline.match_shapes` with its defaults;
 * ``network + ZoomOut, classical check``: of the two maps above, the one with the smaller
@@ -34,7 +34,7 @@ import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file, read_vts
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
 from torchfmap.fmap import select_pointmap
-from torchfmap.learned import load_model, match_with_model
+from torchfmap.learned import load_model, match_with_model, zoomout_size
 from torchfmap.pipeline import match_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +48,7 @@ def main() -> int:
     ap.add_argument("--model", default="pretrained")
     ap.add_argument("--pairs", default=None, help="pairs file (default: all ordered pairs of 080-099)")
     ap.add_argument("--every", type=int, default=1, help="every N-th pair")
-    ap.add_argument("--k-final", type=int, default=100)
+    ap.add_argument("--k-final", type=int, default=None, help="ZoomOut size (default: zoomout_size of the model's k)")
     ap.add_argument("--rotations", type=int, default=1,
                     help="N > 1: only the row 'network + ZoomOut, rotation search' (match_with_model(rotations=N))")
     ap.add_argument("--finetune", type=int, default=0,
@@ -65,6 +65,8 @@ def main() -> int:
     shapes = {n: tfm.load_shape(data / "off" / f"{n}.off") for n in names}
     corr = {n: read_vts(data / "corres" / f"{n}.vts") for n in names}
     model = load_model(args.model)
+    if args.k_final is None:
+        args.k_final = zoomout_size(int(model.hparams.k))
     t0 = time.perf_counter()
     for n in names:  # warm-up: operators and bases into the cache, so the seconds below exclude them
         match_with_model(shapes[n], shapes[n], model)

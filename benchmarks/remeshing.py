@@ -39,7 +39,7 @@ def main() -> int:
     ap.add_argument("--every", type=int, default=9, help="use every N-th of the 380 ordered test pairs")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--classical", action="store_true", help="also run the classical pipeline")
-    ap.add_argument("--k-final", type=int, default=100, help="ZoomOut target size")
+    ap.add_argument("--k-final", type=int, default=None, help="ZoomOut target size (default: zoomout_size of the model's k)")
     ap.add_argument("--write", default=None, metavar="DIR", help="also write each remeshed set as DIR/VARIANT/{off,corres}")
     args = ap.parse_args()
     data = Path(args.data)
@@ -73,7 +73,7 @@ def main() -> int:
                 if method == "classical":
                     p2p = match_shapes(shapes[a], shapes[b]).p2p
                 else:
-                    p2p = match_with_model(shapes[a], shapes[b], model, zoomout_to=args.k_final if method == "model+zoomout" else None,
+                    p2p = match_with_model(shapes[a], shapes[b], model, zoomout_to=(args.k_final or "auto") if method == "model+zoomout" else None,
                                            zoomout_step=5).p2p
                 secs.append(time.perf_counter() - t)
                 geos.setdefault(b, GeodesicDistances(shapes[b]))

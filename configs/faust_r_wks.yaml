@@ -25,7 +25,7 @@ model:
   n_blocks: 4
   out_channels: 256
   dropout: false
-  k: 50
+  k: 128                                # = k_eig: at step 1000, 1.74 against 2.49 with k = 50
   lam: 1.0e-3
   mask: resolvent
   w_bij: 1.0
@@ -33,7 +33,7 @@ model:
   w_lap: 0.0
   w_couple: 1.0
   tau: 0.07
-  n_soft: 1500                          # vertices per shape for the soft coupling term
+  n_soft: 500                           # vertices per shape for the soft coupling term (1500: slower, no better)
   lr: 1.0e-3
   scheduler: cosine
   lr_min_factor: 0.05

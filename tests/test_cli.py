@@ -213,7 +213,7 @@ def test_model_passes_through(pair_files, tmp_path, capsys, monkeypatch):
     seen = {}
 
     def match_with_model(source, target, model, **kwargs):
-        seen["model"] = model
+        seen["model"], seen["zoomout_to"] = model, kwargs.get("zoomout_to")
         return np.zeros(source.n_verts, dtype=np.int64)
 
     fake = types.ModuleType("torchfmap.learned")
@@ -221,8 +221,12 @@ def test_model_passes_through(pair_files, tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "torchfmap.learned", fake)
     out = tmp_path / "m.txt"
     assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model"]) == 0
-    assert seen["model"] == "my-model"
+    assert seen == {"model": "my-model", "zoomout_to": "auto"}  # the model's size decides
     assert (read_map(out) == 0).all()
+    assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--k-final", "60"]) == 0
+    assert seen["zoomout_to"] == 60
+    assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--refine", "none"]) == 0
+    assert seen["zoomout_to"] is None
     capsys.readouterr()
 
 

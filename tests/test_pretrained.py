@@ -8,7 +8,7 @@ import pytest
 
 import torchfmap as tfm
 from torchfmap.eval import evaluate_pairs
-from torchfmap.learned import PRETRAINED_DIR, load_model, match_with_model
+from torchfmap.learned import PRETRAINED_DIR, load_model, match_with_model, zoomout_size
 
 pytestmark = pytest.mark.skipif(
     not all((PRETRAINED_DIR / f).exists() for f in ("faust_r.ckpt", "faust_r_xyz.ckpt")), reason="no shipped models in this build"
@@ -20,7 +20,7 @@ def test_pretrained_maps_a_test_pair(faust_dir: Path):
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
     model = load_model("pretrained")
-    res = match_with_model(sa, sb, model, zoomout_to=100, zoomout_step=5)
+    res = match_with_model(sa, sb, model, zoomout_to="auto", zoomout_step=5)
     assert res.p2p.shape == (sa.n_verts,) and res.p2p.min() >= 0 and res.p2p.max() < sb.n_verts
     err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
     assert err < 0.03  # measured 1.06 (×100) for this pair with the shipped WKS model
@@ -71,3 +71,14 @@ def test_pretrained_is_rotation_invariant(faust_dir: Path):
         errs.append(evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean())
     assert errs[0] < 0.05, errs
     assert abs(errs[1] - errs[0]) < 0.002, errs
+
+
+def test_zoomout_size_grows_from_the_model():
+    assert [zoomout_size(k) for k in (20, 50, 80, 128, 300)] == [100, 100, 160, 200, 200]
+
+
+def test_zoomout_must_grow_the_networks_map(faust_dir: Path):
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_080", "tr_reg_081"))
+    k = int(load_model("pretrained").hparams.k)
+    with pytest.raises(ValueError, match=f"would not grow the network's map of size k={k}"):
+        match_with_model(sa, sb, "pretrained", zoomout_to=k)

@@ -129,7 +129,8 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     d = _match_defaults()
     g = p.add_argument_group("matching options (classical pipeline, see torchfmap.pipeline.match_shapes)")
     g.add_argument("--k-init", type=int, metavar="K", default=d["k_init"], help=f"size of the initial map (default {d['k_init']})")
-    g.add_argument("--k-final", type=int, metavar="K", default=d["k_final"], help=f"size after ZoomOut (default {d['k_final']})")
+    g.add_argument("--k-final", type=int, metavar="K", default=None,
+                   help=f"size after ZoomOut (default {d['k_final']}; with --model: from the model's k, min(200, max(100, 2k)))")
     g.add_argument("--step", type=int, metavar="N", default=d["step"], help=f"ZoomOut step (default {d['step']})")
     g.add_argument("--descriptors", default=d["descriptors"], choices=["wks", "hks", "wks+hks"],
                    help=f"spectral descriptors (default {d['descriptors']})")
@@ -229,12 +230,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_k(args: argparse.Namespace, *shapes) -> None:
-    """Raise CLIError unless the k options suit every shape (``Shape`` or ``(label, n_verts)``)."""
-    k_basis = max(args.k_init, args.k_final if args.refine == "zoomout" else args.k_init)
-    for name, val in (("--k-init", args.k_init), ("--k-final", args.k_final), ("--step", args.step)):
+    """Raise CLIError unless the k options suit every shape (``Shape`` or ``(label, n_verts)``).
+
+    Fills in the classical default of ``--k-final``; with ``--model`` an unset ``--k-final`` stays
+    ``None`` (the model's size decides, see :func:`torchfmap.learned.zoomout_size`)."""
+    if args.k_final is None and getattr(args, "model", None) is None:
+        args.k_final = _match_defaults()["k_final"]
+    k_final = args.k_final if args.k_final is not None else args.k_init
+    k_basis = max(args.k_init, k_final if args.refine == "zoomout" else args.k_init)
+    for name, val in (("--k-init", args.k_init), ("--k-final", k_final), ("--step", args.step)):
         if val < 1:
             raise CLIError(f"{name} must be at least 1, got {val}")
-    if args.refine == "zoomout" and args.k_final < args.k_init:
+    if args.refine == "zoomout" and getattr(args, "model", None) is None and args.k_final < args.k_init:
         raise CLIError(f"--k-final ({args.k_final}) must be at least --k-init ({args.k_init})")
     if getattr(args, "model", None) is None and (args.w_dcomm > 0 or args.w_orient > 0):
         # With operator terms, solve_fmap builds dense k_init² × k_init² systems (a few at once):
@@ -248,7 +255,7 @@ def _check_k(args: argparse.Namespace, *shapes) -> None:
     for s in shapes:
         label, n = s if isinstance(s, tuple) else (s._label(), s.n_verts)
         if k_basis > n - 1:
-            flag = "--k-final" if k_basis == args.k_final and args.refine == "zoomout" else "--k-init"
+            flag = "--k-final" if k_basis == k_final and args.refine == "zoomout" else "--k-init"
             raise CLIError(f"{flag} {k_basis} is above n - 1 = {n - 1} for {label} ({n} vertices)")
 
 
@@ -285,7 +292,8 @@ def _run_match(source, target, args: argparse.Namespace, matcher=None):
         raise CLIError(f"--rotations {rotations}: needs N >= 1, and N > 1 needs --model with ZoomOut refinement")
     if args.model is not None:
         # The learned path refines with ZoomOut to --k-final when --refine zoomout (the default).
-        kwargs.update(zoomout_to=args.k_final if args.refine == "zoomout" else None, zoomout_step=args.step,
+        zoom = (args.k_final if args.k_final is not None else "auto") if args.refine == "zoomout" else None
+        kwargs.update(zoomout_to=zoom, zoomout_step=args.step,
                       finetune_steps=getattr(args, "finetune_steps", 0), with_classical=getattr(args, "with_classical", False),
                       rotations=rotations)
         fn = matcher or _learned_matcher()
@@ -317,7 +325,9 @@ def cmd_match(args: argparse.Namespace) -> int:
     print(f"source {args.source}: {source.n_verts} vertices, {source.n_faces} faces")
     print(f"target {args.target}: {target.n_verts} vertices, {target.n_faces} faces")
     if args.model is not None:
-        print(f"matching with model {args.model}")
+        print(f"matching with model {args.model}"
+              + (f", ZoomOut to {args.k_final if args.k_final is not None else 'the model default'} (step {args.step})"
+                 if args.refine == "zoomout" else ""))
     else:
         print(f"matching: {args.descriptors} descriptors, k {args.k_init}"
               + (f" -> {args.k_final} (ZoomOut, step {args.step})" if args.refine == "zoomout" else f", refine {args.refine}"))
