@@ -23,7 +23,7 @@ def test_pretrained_maps_a_test_pair(faust_dir: Path):
     res = match_with_model(sa, sb, model, zoomout_to="auto", zoomout_step=5)
     assert res.p2p.shape == (sa.n_verts,) and res.p2p.min() >= 0 and res.p2p.max() < sb.n_verts
     err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
-    assert err < 0.03  # measured 1.06 (×100) for this pair with the shipped WKS model
+    assert err < 0.03  # measured 0.91 (×100) for this pair with the shipped WKS model (k = 128, ZoomOut to 200)
 
 
 def test_classical_check_rescues_a_failed_pair(faust_dir: Path):
@@ -56,7 +56,7 @@ def test_rotation_search_rescues_a_pose_the_network_misreads(faust_dir: Path):
 
 def test_pretrained_is_rotation_invariant(faust_dir: Path):
     """The recommended model reads WKS, so an arbitrary rigid motion of the input changes nothing
-    (measured: 2.51 as given and turned, ×100; the xyz model's error on this pose-8 pair ranges
+    (measured: 1.51 as given and turned, ×100; the xyz model's error on this pose-8 pair ranges
     from 1.6 to 54 with the input's rotation)."""
     from scipy.spatial.transform import Rotation
 
