@@ -241,11 +241,21 @@ def test_nested_dissection_solver_matches_colamd(make_bumpy_sphere):
     assert relative_residuals(W, M, ev_nd, phi_nd).max() < 1e-8
 
 
-def test_shifted_solver_falls_back_to_pivoting_when_not_spd(make_icosphere):
+def test_shifted_solver_falls_back_to_pivoting_when_not_spd(make_icosphere, monkeypatch):
+    import torchfmap.eigensolver as es
+
+    calls = []
+    real_splu = es.spla.splu
+    monkeypatch.setattr(es.spla, "splu", lambda A, **kw: calls.append(kw) or real_splu(A, **kw))
     s = make_icosphere(3)
     W, M = laplacian_and_mass(s)
     A = (W - 5.0 * sp.diags(M)).tocsc()  # between eigenvalues 2 and 6: indefinite
     solve = _shifted_solver(A, s.verts, spd=True)
+    # the unpivoted factorisation was tried, found not SPD, and replaced by a pivoted one
+    assert [c.get("diag_pivot_thresh") for c in calls] == [0.0, None]
     b = np.random.default_rng(0).standard_normal(s.n_verts)
     x = solve(b)
-    assert np.linalg.norm(A @ x - b) < 1e-8 * np.linalg.norm(b) * np.abs(A).max() * s.n_verts
+    assert np.linalg.norm(A @ x - b) < 1e-10 * np.linalg.norm(b) * np.abs(A).max() * s.n_verts
+    calls.clear()
+    _shifted_solver((W + 1e-3 * sp.diags(M)).tocsc(), s.verts, spd=True)
+    assert [c.get("diag_pivot_thresh") for c in calls] == [0.0]  # SPD: one factorisation
