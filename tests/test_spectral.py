@@ -219,6 +219,30 @@ def test_faust_matches_scipy(faust_dir):
     assert abs(ev[0] - ref[0]) <= 1e-8 * ref[1]
 
 
+def test_sparser_ordering_is_kept(make_icosphere, monkeypatch):
+    """Of COLAMD and nested dissection, the solver keeps the factorisation with less fill."""
+    import torchfmap.eigensolver as es
+
+    s = make_icosphere(5)
+    W, M = laplacian_and_mass(s)
+    A = (W + 1e-3 * sp.diags(M)).tocsc()
+    factors = []
+    real_splu = es.spla.splu
+
+    def spy(B, **kw):
+        lu = real_splu(B, **kw)
+        factors.append((kw.get("permc_spec", "COLAMD"), lu.L.nnz + lu.U.nnz))
+        return lu
+
+    monkeypatch.setattr(es.spla, "splu", spy)
+    solve = _shifted_solver(A, s.verts, spd=True)
+    b = np.random.default_rng(1).standard_normal(s.n_verts)
+    np.testing.assert_allclose(A @ solve(b), b, atol=1e-8 * np.abs(b).max())
+    (_, fill_colamd), (_, fill_nd) = factors
+    kept_nd = not hasattr(solve, "__self__")  # the permuting closure, not SuperLU's bound method
+    assert kept_nd == (fill_nd < fill_colamd)
+
+
 def test_nested_dissection_ordering_cuts_fill(make_icosphere):
     s = make_icosphere(5)  # 10242 vertices
     W, M = laplacian_and_mass(s)
@@ -251,11 +275,11 @@ def test_shifted_solver_falls_back_to_pivoting_when_not_spd(make_icosphere, monk
     W, M = laplacian_and_mass(s)
     A = (W - 5.0 * sp.diags(M)).tocsc()  # between eigenvalues 2 and 6: indefinite
     solve = _shifted_solver(A, s.verts, spd=True)
-    # the unpivoted factorisation was tried, found not SPD, and replaced by a pivoted one
-    assert [c.get("diag_pivot_thresh") for c in calls] == [0.0, None]
+    # COLAMD, then the unpivoted nested dissection, found not SPD and replaced by a pivoted one
+    assert [c.get("diag_pivot_thresh") for c in calls] == [None, 0.0, None]
     b = np.random.default_rng(0).standard_normal(s.n_verts)
     x = solve(b)
     assert np.linalg.norm(A @ x - b) < 1e-10 * np.linalg.norm(b) * np.abs(A).max() * s.n_verts
     calls.clear()
     _shifted_solver((W + 1e-3 * sp.diags(M)).tocsc(), s.verts, spd=True)
-    assert [c.get("diag_pivot_thresh") for c in calls] == [0.0]  # SPD: one factorisation
+    assert [c.get("diag_pivot_thresh") for c in calls] == [None, 0.0]  # SPD: no pivoted retry

@@ -3,9 +3,9 @@
 Shift-invert Lanczos (ARPACK) on the symmetrically scaled standard problem
 ``M^-½ W M^-½ ψ = λ ψ`` with one sparse LU factorisation of ``W + σM``. Compared with
 ``eigsh(W, k, M, sigma=...)`` this drops ARPACK's B-inner products and its generalized-mode
-bookkeeping, and, given vertex positions, factorises in a geometric nested-dissection order
-(:mod:`torchfmap.ordering`) without pivoting (``W + σM`` is SPD), which halves the factors' fill
-at 50k vertices (``benchmarks/basis.py`` has the timings). A smaller Lanczos basis
+bookkeeping, and, given vertex positions, also tries a geometric nested-dissection order
+(:mod:`torchfmap.ordering`) without pivoting (``W + σM`` is SPD) and keeps whichever ordering
+fills the factors less (``benchmarks/basis.py`` has the timings). A smaller Lanczos basis
 (``ncv ≈ 1.6k``) was faster still but lost copies of repeated eigenvalues on symmetric meshes, and
 a block Krylov variant with BLAS-3 orthogonalisation needed about twice as many solves.
 """
@@ -54,8 +54,9 @@ def eigsh_smallest(
         tol: ARPACK's relative accuracy of the Ritz values of the shift-inverted operator.
         sigma: shift, default ``1e-2 / trace(M)`` (below the first non-zero eigenvalue of any
             connected surface, whatever its units; eigenvalues scale as 1/area).
-        coords: ``[n, 3]`` vertex positions: factorise in nested-dissection order (faster; the
-            result is the same to rounding). ``None``: SuperLU's COLAMD ordering.
+        coords: ``[n, 3]`` vertex positions: also try a nested-dissection ordering and keep the
+            sparser factorisation (the result is the same to rounding). ``None``: SuperLU's
+            COLAMD ordering only.
 
     Returns:
         ``evals`` ``[k]`` ascending (units: 1/area) and ``evecs`` ``[n, k]``, M-orthonormal,
@@ -93,14 +94,21 @@ def eigsh_smallest(
 
 
 def _shifted_solver(A: sp.spmatrix, coords: np.ndarray | None, spd: bool):
-    """``x ↦ A⁻¹ x`` for vectors ``[n]``, by one sparse LU factorisation of ``A``."""
+    """``x ↦ A⁻¹ x`` for vectors ``[n]``, by one sparse LU factorisation of ``A``.
+
+    With ``coords``, both SuperLU's COLAMD ordering and a geometric nested dissection are
+    factorised and the sparser factors are kept: the solves, repeated a few hundred times, cost in
+    proportion to the fill, and neither ordering wins everywhere. Nested dissection halves the fill
+    on the generated surfaces (5.8M against 10.2M non-zeros at 50k vertices); COLAMD does better on
+    FAUST's human scans (1.27M against 1.64M at 20k), whose limbs make median-plane cuts long.
+    """
+    colamd = spla.splu(sp.csc_matrix(A))
     if coords is None:
-        return spla.splu(sp.csc_matrix(A)).solve
+        return colamd.solve
     perm = nested_dissection(A, coords)
     Ap = sp.csr_matrix(A)[perm][:, perm].tocsc()
-    # An SPD matrix needs no pivoting, and without it SuperLU keeps the symmetric ordering.
     lu = None
-    if spd:
+    if spd:  # an SPD matrix needs no pivoting, and without it SuperLU keeps the symmetric ordering
         try:
             lu = spla.splu(Ap, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         except RuntimeError:  # an exactly zero pivot: not SPD after all
@@ -109,6 +117,9 @@ def _shifted_solver(A: sp.spmatrix, coords: np.ndarray | None, spd: bool):
             lu = None
     if lu is None:
         lu = spla.splu(Ap, permc_spec="NATURAL")
+    if lu.L.nnz + lu.U.nnz >= colamd.L.nnz + colamd.U.nnz:
+        return colamd.solve
+    del colamd
 
     def solve(b: np.ndarray) -> np.ndarray:
         x = np.empty_like(b)
