@@ -28,11 +28,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 VARIANTS: dict[str, tuple[str, list[str]]] = {
     "baseline": ("the config as it is", []),
-    "k30": ("functional maps of size k = 30 (instead of 50)", ["model.k=30"]),
-    "nsoft500": ("500 sampled vertices per shape in the soft coupling term (instead of 1500)", ["model.n_soft=500"]),
-    "width64": ("DiffusionNet width 64 (instead of 128)", ["model.width=64"]),
+    "k50": ("functional maps of size k = 50", ["model.k=50"]),
+    "k30": ("functional maps of size k = 30", ["model.k=30"]),
+    "nsoft1500": ("1500 sampled vertices per shape in the soft coupling term", ["model.n_soft=1500"]),
+    "nsoft500": ("500 sampled vertices per shape in the soft coupling term", ["model.n_soft=500"]),
+    "width64": ("DiffusionNet width 64", ["model.width=64"]),
     "bf16": ("bf16 mixed precision for the network", ["trainer.precision=bf16-mixed"]),
-    "shapes40": ("train on 40 shapes, 000-039 (instead of 80)", ["data.train={start: 0, stop: 40, format: 'tr_reg_{:03d}'}"]),
+    "shapes40": ("train on 40 shapes, 000-039", ["data.train={start: 0, stop: 40, format: 'tr_reg_{:03d}'}"]),
     "xyz": ("xyz input with random rotations about the up axis (instead of WKS)", ["data.input=xyz"]),
 }
 
