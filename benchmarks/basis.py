@@ -3,16 +3,17 @@
 
 For each mesh, in the same run, times
 
-* ``torchfmap.eigensolver.eigsh_smallest(W, mass, k, coords=verts)`` (what ``compute_basis``
-  runs: nested-dissection ordering), the same with SuperLU's COLAMD ordering (``coords=None``),
-  and
+* ``torchfmap.eigensolver.eigsh_smallest(W, mass, k, coords=verts)``, what ``compute_basis`` runs
+  (two spectrum slices at once where two CPUs are free, each factorised in the sparser of COLAMD
+  and nested-dissection order),
+* the same with ``workers=1`` (one slice, one process), and
 * ``scipy.sparse.linalg.eigsh(W, k, sp.diags(mass), sigma=-0.01)``
 
-on the same cotangent stiffness ``W`` and lumped mass, and prints a markdown table with the seconds
-(wall clock, and CPU time of this process, which is less disturbed by other load on the
-machine) of each, the speed-ups, the largest relative residual ``‖Wφ − λMφ‖ / ‖Wφ‖`` of each
-(:func:`torchfmap.eigensolver.relative_residuals`) and the largest relative difference between the
-two sets of eigenvalues (which would reveal a missed eigenvalue).
+on the same cotangent stiffness ``W`` and lumped mass, and prints a markdown table with the
+wall-clock seconds of each (best of ``--repeat``), the speed-ups, the largest relative residual
+``‖Wφ − λMφ‖ / ‖Wφ‖`` of each (:func:`torchfmap.eigensolver.relative_residuals`) and the largest
+relative difference between the two sets of eigenvalues (which would reveal a missed eigenvalue).
+Run it on an otherwise idle machine: the two slices need both cores.
 
 Meshes: generated tori of about ``--sizes`` vertices, deformed by smooth random bumps so that they
 have no symmetry (no repeated eigenvalues), and real FAUST_r meshes (about 5k vertices), one of them
@@ -83,19 +84,17 @@ def faust_meshes(faust: Path) -> list[Shape]:
 
 def bench(shape: Shape, k: int, repeat: int) -> dict:
     W, mass = laplacian_and_mass(shape)
-    t_ours, t_scipy, c_ours, c_scipy, t_colamd = [], [], [], [], []
+    t_ours, t_one, t_scipy = [], [], []
     for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0 = time.perf_counter()
         ev, phi = eigsh_smallest(W, mass, k, coords=shape.verts)
         t_ours.append(time.perf_counter() - t0)
-        c_ours.append(time.process_time() - c0)
         t0 = time.perf_counter()
-        eigsh_smallest(W, mass, k)
-        t_colamd.append(time.perf_counter() - t0)
-        t0, c0 = time.perf_counter(), time.process_time()
+        eigsh_smallest(W, mass, k, coords=shape.verts, workers=1)
+        t_one.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
         ev_s, phi_s = spla.eigsh(W, k, sp.diags(mass), sigma=-0.01)
         t_scipy.append(time.perf_counter() - t0)
-        c_scipy.append(time.process_time() - c0)
     order = np.argsort(ev_s)
     ev_s, phi_s = ev_s[order], phi_s[:, order]
     nz = slice(1, None)  # the first eigenvalue is ≈ 0: relative differences are meaningless there
@@ -103,10 +102,8 @@ def bench(shape: Shape, k: int, repeat: int) -> dict:
         "name": shape.name,
         "n": shape.n_verts,
         "t_ours": min(t_ours),
+        "t_one": min(t_one),
         "t_scipy": min(t_scipy),
-        "t_colamd": min(t_colamd),
-        "c_ours": min(c_ours),
-        "c_scipy": min(c_scipy),
         "res_ours": float(relative_residuals(W, mass, ev, phi).max()),
         "res_scipy": float(relative_residuals(W, mass, ev_s, phi_s).max()),
         "dlam": float((np.abs(ev[nz] - ev_s[nz]) / np.abs(ev_s[nz])).max()),
@@ -142,20 +139,20 @@ def main(argv: list[str] | None = None) -> None:
         flush=True,
     )
     header = (
-        "| mesh | vertices | torchfmap (s) | scipy (s) | speed-up | same with COLAMD (s) | torchfmap CPU (s) | scipy CPU (s) | "
-        "CPU speed-up | max rel. residual torchfmap | max rel. residual scipy | max rel. Δλ |"
+        "| mesh | vertices | torchfmap (s) | scipy (s) | speed-up | one slice (s) | one slice speed-up | "
+        "max rel. residual torchfmap | max rel. residual scipy | max rel. Δλ |"
     )
     rows = []
     for s in meshes:
         r = bench(s, args.k, args.repeat)
         rows.append(
-            f"| {r['name']} | {r['n']} | {r['t_ours']:.2f} | {r['t_scipy']:.2f} | {r['t_scipy'] / r['t_ours']:.2f}× | {r['t_colamd']:.2f} | "
-            f"{r['c_ours']:.2f} | {r['c_scipy']:.2f} | {r['c_scipy'] / r['c_ours']:.2f}× | {r['res_ours']:.1e} | {r['res_scipy']:.1e} | {r['dlam']:.1e} |"
+            f"| {r['name']} | {r['n']} | {r['t_ours']:.2f} | {r['t_scipy']:.2f} | {r['t_scipy'] / r['t_ours']:.2f}× | {r['t_one']:.2f} | "
+            f"{r['t_scipy'] / r['t_one']:.2f}× | {r['res_ours']:.1e} | {r['res_scipy']:.1e} | {r['dlam']:.1e} |"
         )
         print(f"  done: {rows[-1]}", flush=True)
     print()
     print(header)
-    print("|" + "---|" * 12)
+    print("|" + "---|" * 10)
     print("\n".join(rows))
 
 

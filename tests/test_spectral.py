@@ -170,12 +170,14 @@ def test_fem_sphere_spectrum(sphere_spectra):
 
 
 
+@pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.parametrize("ordering", ["colamd", "nested-dissection"])
 @pytest.mark.parametrize("mass, k", [("fem", 25), ("lumped", 50)])
-def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k, ordering):
+def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k, ordering, workers):
     s = make_icosphere(4)
     W, M = laplacian_and_mass(s, mass=mass)
-    ev, _ = eigsh_smallest(W, M, k, coords=s.verts if ordering == "nested-dissection" else None)
+    # workers=2 (lumped mass): two spectrum slices, stitched between the 13-fold l = 6 cluster's neighbours
+    ev, _ = eigsh_smallest(W, M, k, coords=s.verts if ordering == "nested-dissection" else None, workers=workers)
     Mm = sp.diags(M) if isinstance(M, np.ndarray) else M
     # Dense reference: scipy's own eigsh(sigma=...) sometimes drops a copy of a repeated eigenvalue
     # here (seen once with FEM mass: 4 copies of a 5-fold one), a dense solve never does.
@@ -283,3 +285,71 @@ def test_shifted_solver_falls_back_to_pivoting_when_not_spd(make_icosphere, monk
     calls.clear()
     _shifted_solver((W + 1e-3 * sp.diags(M)).tocsc(), s.verts, spd=True)
     assert [c.get("diag_pivot_thresh") for c in calls] == [None, 0.0]  # SPD: no pivoted retry
+
+
+def test_two_slices_match_one_slice(make_bumpy_sphere):
+    """Spectrum slicing (the upper slice in a forked process) gives the single-slice result."""
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ev1, phi1 = eigsh_smallest(W, M, 60, coords=s.verts, workers=1)
+    ev2, phi2 = eigsh_smallest(W, M, 60, coords=s.verts, workers=2)
+    np.testing.assert_allclose(ev2[1:], ev1[1:], rtol=1e-10)
+    assert relative_residuals(W, M, ev2, phi2).max() < 1e-8
+    assert np.abs(phi2.T @ (M[:, None] * phi2) - np.eye(60)).max() < 1e-10
+    # no repeated eigenvalues on the bumpy sphere: the same vectors, signs fixed the same way
+    np.testing.assert_allclose(phi2, phi1, atol=1e-6)
+
+
+def test_slices_that_do_not_cover_fall_back(make_bumpy_sphere, monkeypatch):
+    import torchfmap.eigensolver as es
+
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ref, _ = eigsh_smallest(W, M, 50, workers=1)
+    calls = []
+    real_nearest = es._nearest
+    monkeypatch.setattr(es, "_nearest", lambda W, M, k, tau, *a: calls.append(k) or real_nearest(W, M, k, tau, *a))
+    # an upper slice far above the lower one leaves a gap
+    monkeypatch.setattr(es, "_slice_plan", lambda k, area: (30, 100 * ref[-1], 25))
+    ev, phi = eigsh_smallest(W, M, 50, workers=2)
+    assert calls == [30, 50]  # the lower slice here, then the single-slice solve (the child's call is not seen)
+    np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-10)
+    assert relative_residuals(W, M, ev, phi).max() < 1e-8
+
+
+def test_failing_child_falls_back(make_bumpy_sphere, monkeypatch):
+    import torchfmap.eigensolver as es
+
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ref, _ = eigsh_smallest(W, M, 50, workers=1)
+    real_nearest = es._nearest
+
+    def upper_fails(W, M, k, tau, *a):
+        if tau > 0:  # only the upper slice, in the child, is centred above zero
+            raise MemoryError("no memory for the upper slice")
+        return real_nearest(W, M, k, tau, *a)
+
+    monkeypatch.setattr(es, "_nearest", upper_fails)
+    ev, _ = eigsh_smallest(W, M, 50, workers=2)
+    np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-10)
+
+
+def test_stitch_cuts_at_the_widest_gap_of_the_overlap():
+    from torchfmap.eigensolver import _stitch
+
+    vec = lambda lam: np.tile(lam, (3, 1))  # columns tagged by their eigenvalue
+    low = np.array([0.0, 1.0, 2.0, 3.0, 3.1, 3.2, 5.0, 5.5, 6.0])  # trusted below 5.0 (2 guard pairs)
+    high = np.array([2.0, 3.0, 3.1, 3.2, 5.0, 5.5, 6.0, 7.0, 8.0, 9.0, 10.0])  # nearest 6: trusted |λ − 6| < 3
+    ev, X = _stitch((low, vec(low)), (high, vec(high)), 6.0, 9)
+    # overlap (3, 5): the cut falls in the 3.2 → 5 gap, so the 3.1–3.2 cluster comes whole from one slice
+    np.testing.assert_array_equal(ev, [0, 1, 2, 3, 3.1, 3.2, 5, 5.5, 6])
+    np.testing.assert_array_equal(X[0], ev)
+    assert len(_stitch((low, vec(low)), (high, vec(high)), 6.0, 11)[0]) == 11
+    assert _stitch((low, vec(low)), (high, vec(high)), 6.0, 12) is None  # high trusted below 9 only: 11 values
+    far = high + 3.0  # nearest 9: trusted above 6, low trusted below 5: a gap
+    assert _stitch((low, vec(low)), (far, vec(far)), 9.0, 9) is None
+    cluster = np.array([0.0, 1.0, 2.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0])  # low trusted below 3.0
+    high2 = np.array([2.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 4.0, 5.0, 6.0])
+    ev, _ = _stitch((cluster, vec(cluster)), (high2, vec(high2)), 3.5, 9)  # high trusted on (2, 5)
+    np.testing.assert_array_equal(ev, [0, 1, 2, 3, 3, 3, 3, 3, 3])  # the 6 copies all from the upper slice

@@ -8,8 +8,23 @@ bookkeeping, and, given vertex positions, also tries a geometric nested-dissecti
 fills the factors less (``benchmarks/basis.py`` has the timings). A smaller Lanczos basis
 (``ncv ≈ 1.6k``) was faster still but lost copies of repeated eigenvalues on symmetric meshes, and
 a block Krylov variant with BLAS-3 orthogonalisation needed about twice as many solves.
+
+Most of ARPACK's time goes into orthogonalising against its Lanczos basis (memory-bound
+matrix–vector products), which a second BLAS thread speeds up only 1.45×. With two free CPUs the
+spectrum is therefore cut in two slices solved at the same time, one BLAS thread each: the lower
+one here, the upper one (eigenvalues nearest a shift placed by Weyl's law) in a forked process.
+Each has a bit more than half the pairs; together they need about 25 % more solves than one slice
+but finish 1.1–1.35× sooner. The slices overlap, and they are stitched at a gap of the overlap
+where both are complete.
 """
 from __future__ import annotations
+
+import contextlib
+import ctypes
+import multiprocessing as mp
+import os
+import sys
+import threading
 
 import numpy as np
 import scipy.linalg as sla
@@ -44,6 +59,7 @@ def eigsh_smallest(
     tol: float = 1e-12,
     sigma: float | None = None,
     coords: np.ndarray | None = None,
+    workers: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` with ``W`` symmetric PSD and ``M`` SPD.
 
@@ -57,6 +73,13 @@ def eigsh_smallest(
         coords: ``[n, 3]`` vertex positions: also try a nested-dissection ordering and keep the
             sparser factorisation (the result is the same to rounding). ``None``: SuperLU's
             COLAMD ordering only.
+        workers: ``2`` solves two slices of the spectrum at the same time, one in a forked child
+            process (lumped mass only); ``1`` never does. ``None`` (default): 2 where that is
+            safe and pays (Linux, two or more CPUs available, no other Python thread running, not
+            a daemonic pool worker, ``OPENBLAS_NUM_THREADS``/``OMP_NUM_THREADS`` not set to 1,
+            ``k ≥ 40`` and ``n ≥ 2000``). The result is the same to rounding either way; if the slices do
+            not cover the ``k`` smallest eigenvalues (the split is placed by Weyl's law, which
+            assumes a surface without boundary) the single-slice solve runs instead.
 
     Returns:
         ``evals`` ``[k]`` ascending (units: 1/area) and ``evecs`` ``[n, k]``, M-orthonormal,
@@ -73,24 +96,168 @@ def eigsh_smallest(
         return evals, _fix_signs(evecs)
     if sigma is None:
         sigma = 1e-2 / float(Msp.diagonal().sum())
-    solve = _shifted_solver(W + sigma * Msp, coords, spd=sigma > 0)
-    if diag_mass:
-        d = np.sqrt(M)
-        op = spla.LinearOperator((n, n), matvec=lambda x: d * solve(d * x), dtype=np.float64)
-        # A seeded random start makes runs repeatable. It must not be an eigenvector (the constant
-        # mode would be): Lanczos from an invariant subspace silently loses repeated eigenvalues.
-        v0 = np.random.default_rng(0).standard_normal(n)
-        mu, psi = spla.eigsh(op, k, which="LM", ncv=min(n, 2 * k + 20), tol=tol, v0=v0)
-        evecs = psi / d[:, None]
-    else:
+    if not diag_mass:
+        solve = _shifted_solver(W + sigma * Msp, coords, spd=sigma > 0)
         mu, evecs = spla.eigsh(
             W.tocsc(), k, Msp.tocsc(), sigma=-sigma, tol=tol, v0=np.random.default_rng(0).standard_normal(n),
             OPinv=spla.LinearOperator((n, n), matvec=solve, dtype=np.float64),
         )
-        mu = 1.0 / (mu + sigma)
-    evals = 1.0 / mu - sigma
+        order = np.argsort(mu)  # eigsh in shift-invert mode returns the eigenvalues themselves
+        return mu[order], _fix_signs(evecs[:, order])
+    if _slicing_pays(workers, n, k):
+        sliced = _two_slices(W, M, k, tol, sigma, coords)
+        if sliced is not None:
+            return sliced[0], _fix_signs(sliced[1])
+    evals, evecs = _nearest(W, M, k, -sigma, tol, coords)
+    return evals, _fix_signs(evecs)
+
+
+def _nearest(W: sp.spmatrix, M: np.ndarray, k: int, tau: float, tol: float, coords: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` eigenpairs of ``W φ = λ M φ`` (lumped ``M`` ``[n]``) with ``λ`` nearest ``tau``, ascending.
+
+    Lanczos on ``M^-½ (W − τM)⁻¹ M^-½``, whose largest-magnitude eigenvalues are ``1 / (λ − τ)``.
+    """
+    n = W.shape[0]
+    solve = _shifted_solver(W - tau * sp.diags(M), coords, spd=tau < 0)
+    d = np.sqrt(M)
+    op = spla.LinearOperator((n, n), matvec=lambda x: d * solve(d * x), dtype=np.float64)
+    # A seeded random start makes runs repeatable. It must not be an eigenvector (the constant
+    # mode would be): Lanczos from an invariant subspace silently loses repeated eigenvalues.
+    v0 = np.random.default_rng(0).standard_normal(n)
+    nu, psi = spla.eigsh(op, k, which="LM", ncv=min(n, 2 * k + 20), tol=tol, v0=v0)
+    evals = tau + 1.0 / nu
     order = np.argsort(evals)
-    return evals[order], _fix_signs(evecs[:, order])
+    return evals[order], psi[:, order] / d[:, None]
+
+
+def _slicing_pays(workers: int | None, n: int, k: int) -> bool:
+    if workers is not None:
+        if workers not in (1, 2):
+            raise ValueError(f"workers must be None, 1 or 2, got {workers}")
+        return workers == 2 and "fork" in mp.get_all_start_methods()
+    # Forking is only safe while no other thread can hold a lock the child would need; a process
+    # told to use one thread (a worker of a pool that shares out the cores) keeps to one core.
+    one_thread = os.environ.get("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS")) == "1"
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return (sys.platform.startswith("linux") and cpus >= 2 and not one_thread and threading.active_count() == 1
+            and k >= 40 and n >= 2000 and not mp.current_process().daemon)
+
+
+def _slice_plan(k: int, area: float) -> tuple[int, float, int]:
+    """``(k_low, tau, c)``: the lower slice takes the ``k_low`` smallest pairs, the upper one the ``c``
+    nearest ``tau``. Weyl's law ``λ_i ≈ 4π i / area`` places them so that, past their guard pairs,
+    they overlap by about 0.12 k and the upper one reaches 1.1 k (slack for the law's error, about
+    10 % on FAUST)."""
+    k_low = int(np.ceil(0.55 * k))
+    lo, hi = k_low - 0.12 * k, 1.1 * k
+    c = int(np.ceil(hi - lo))
+    c += 2 * _guard(c)
+    return k_low + _guard(k_low), 4.0 * np.pi * 0.5 * (lo + hi) / area, c
+
+
+def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float, coords: np.ndarray | None):
+    """``(evals, evecs)`` from two slices solved at once, or ``None`` if they do not cover ``k``."""
+    k_low, tau, c = _slice_plan(k, float(M.sum()))
+    if c >= W.shape[0] - 1:
+        return None
+    ctx = mp.get_context("fork")
+    receive, send = ctx.Pipe(duplex=False)
+    # Each process gets one BLAS thread: two processes on two cores, no oversubscription.
+    with _single_threaded_blas():
+        child = ctx.Process(target=_slice_child, args=(send, W, M, c, tau, tol, coords), daemon=True)
+        child.start()
+        send.close()
+        try:
+            low = _nearest(W, M, k_low, -sigma, tol, coords)
+            try:
+                high = receive.recv()
+            except EOFError:  # the child died (killed, out of memory)
+                high = None
+        finally:
+            receive.close()
+            child.join()
+    if not isinstance(high, tuple):
+        return None
+    return _stitch(low, high, tau, k)
+
+
+def _slice_child(send, W, M, c, tau, tol, coords) -> None:
+    try:
+        send.send(_nearest(W, M, c, tau, tol, coords))
+    except Exception as exc:  # reported to the parent, which falls back to one slice
+        send.send(exc)
+    finally:
+        send.close()
+
+
+def _guard(count: int) -> int:
+    """How many of a slice's outermost pairs are not trusted. ARPACK can return a wrong member of a
+    cluster of (nearly) repeated eigenvalues that the wanted count cuts through (seen on an
+    icosphere: a copy of a 5-fold eigenvalue replaced by the next one), only ever among the last few."""
+    return max(2, int(np.ceil(0.05 * count)))
+
+
+def _stitch(low: tuple[np.ndarray, np.ndarray], high: tuple[np.ndarray, np.ndarray], tau: float, k: int):
+    """Join the smallest pairs ``low`` and the pairs ``high`` nearest ``tau``, or ``None`` if they
+    leave a gap, have no clear cut, or give fewer than ``k``.
+
+    Without their outermost :func:`_guard` pairs, ``low`` holds every eigenvalue below its largest
+    kept one and ``high`` every one closer to ``tau`` than its farthest kept one. The cut goes in
+    the widest gap between ``high``'s eigenvalues inside that overlap, so that no cluster of
+    (nearly) repeated eigenvalues is split between the slices.
+    """
+    la, xa = low
+    lb, xb = high
+    top = la[len(la) - _guard(len(la)) - 1]  # low is complete below this
+    dist = np.sort(np.abs(lb - tau))
+    radius = dist[len(lb) - _guard(len(lb)) - 1]  # high is complete closer to tau than this
+    bottom = tau - radius
+    if top <= bottom:
+        return None
+    points = np.concatenate([[bottom], lb[(lb > bottom) & (lb < top)], [top]])
+    gaps = np.diff(points)
+    g = int(np.argmax(gaps))
+    if gaps[g] <= 1e-6 * top:  # the whole overlap is one cluster
+        return None
+    cut = 0.5 * (points[g] + points[g + 1])
+    keep_a, keep_b = la < cut, (lb >= cut) & (np.abs(lb - tau) < radius)
+    if keep_a.sum() + keep_b.sum() < k:
+        return None
+    evals = np.concatenate([la[keep_a], lb[keep_b]])[:k]
+    evecs = np.concatenate([xa[:, keep_a], xb[:, keep_b]], axis=1)[:, :k]
+    return evals, evecs
+
+
+@contextlib.contextmanager
+def _single_threaded_blas():
+    """Limit every loaded OpenBLAS (NumPy's and SciPy's copies) to one thread, then restore it.
+
+    What threadpoolctl does, for the two libraries NumPy and SciPy wheels ship; anything else is
+    left as it is.
+    """
+    restore = []
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({line.split()[-1] for line in f if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        paths = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("", "64_"):
+            get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None) or getattr(lib, f"openblas_get_num_threads{suffix}", None)
+            set_ = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None) or getattr(lib, f"openblas_set_num_threads{suffix}", None)
+            if get is not None and set_ is not None:
+                restore.append((set_, get()))
+                set_(1)
+                break
+    try:
+        yield
+    finally:
+        for set_, n in restore:
+            set_(n)
 
 
 def _shifted_solver(A: sp.spmatrix, coords: np.ndarray | None, spd: bool):
