@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import torchfmap.spectral as spectral
-from torchfmap import Shape, cache_dir, clear_cache, compute_basis
+from torchfmap import Shape, cache_dir, clear_cache, compute_bases, compute_basis
+from torchfmap.eigensolver import can_fork
 from torchfmap.cache import cache_key, load_entry, save_entry
 
 
@@ -239,3 +240,25 @@ def test_concurrent_writers_same_key(tmp_cache, make_bumpy_sphere, forbid_solve)
     forbid_solve()
     b = compute_basis(s, k)  # loads the entry the two processes raced to write
     np.testing.assert_array_equal(b.evals.numpy(), results[0][2])
+
+
+def test_compute_bases_two_at_a_time(tmp_cache, make_bumpy_sphere, count_solves):
+    """compute_bases gives compute_basis's results, solving pairs of shapes at once (one forked)."""
+    shapes = [make_bumpy_sphere(3, seed=s) for s in range(3)]
+    out = compute_bases(shapes, 20)
+    # the second shape of the first pair is solved in the child, where this counter does not see it
+    assert len(count_solves) == (2 if can_fork() else 3)
+    assert len(entries(tmp_cache)) == 3
+    for s, b in zip(shapes, out):
+        ref = compute_basis(s, 20, cache=False)
+        np.testing.assert_allclose(b.evals[1:], ref.evals[1:], rtol=1e-10)
+        np.testing.assert_allclose(b.evecs, ref.evecs, atol=1e-8)
+    count_solves.clear()
+    again = compute_bases(shapes, 20)
+    assert count_solves == []
+    assert all(torch.equal(a.evecs, b.evecs) for a, b in zip(out, again))
+
+
+def test_compute_bases_raises_the_error_of_either_shape(tmp_cache, make_bumpy_sphere, make_icosphere):
+    with pytest.raises(ValueError, match="42 vertices"):
+        compute_bases([make_bumpy_sphere(3), make_icosphere(1)], 42)  # the icosphere is the child's

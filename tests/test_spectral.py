@@ -353,3 +353,23 @@ def test_stitch_cuts_at_the_widest_gap_of_the_overlap():
     high2 = np.array([2.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 4.0, 5.0, 6.0])
     ev, _ = _stitch((cluster, vec(cluster)), (high2, vec(high2)), 3.5, 9)  # high trusted on (2, 5)
     np.testing.assert_array_equal(ev, [0, 1, 2, 3, 3, 3, 3, 3, 3])  # the 6 copies all from the upper slice
+
+
+def test_failing_lower_slice_stops_the_child(make_bumpy_sphere, monkeypatch):
+    import torchfmap.eigensolver as es
+
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    real_nearest = es._nearest
+
+    def lower_fails(W, M, k, tau, *a):
+        if tau < 0:
+            raise KeyboardInterrupt
+        return real_nearest(W, M, k, tau, *a)
+
+    monkeypatch.setattr(es, "_nearest", lower_fails)
+    with pytest.raises(KeyboardInterrupt):
+        eigsh_smallest(W, M, 50, workers=2)
+    import multiprocessing as mp
+
+    assert not mp.active_children()  # the upper slice's process was stopped and reaped

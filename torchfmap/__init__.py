@@ -10,14 +10,14 @@ from .cache import cache_dir, clear_cache
 from .descriptors import hks, landmark_hks, landmark_wks, wks
 from .operators import cotan_stiffness, laplacian_and_mass, mass_matrix
 from .shape import Shape, ShapeError, load_shape, save_shape, validate_shape
-from .spectral import SpectralBasis, compute_basis, project, reconstruct
+from .spectral import SpectralBasis, compute_bases, compute_basis, project, reconstruct
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Shape", "ShapeError", "load_shape", "save_shape", "validate_shape",
     "cotan_stiffness", "mass_matrix", "laplacian_and_mass",
-    "SpectralBasis", "compute_basis", "project", "reconstruct",
+    "SpectralBasis", "compute_basis", "compute_bases", "project", "reconstruct",
     "cache_dir", "clear_cache",
     "hks", "wks", "landmark_hks", "landmark_wks",
 ]

@@ -33,7 +33,7 @@ import scipy.sparse.linalg as spla
 
 from .ordering import nested_dissection
 
-__all__ = ["eigsh_smallest", "relative_residuals"]
+__all__ = ["eigsh_smallest", "relative_residuals", "can_fork", "forked", "single_threaded_blas"]
 
 
 def relative_residuals(W: sp.spmatrix, M: np.ndarray | sp.spmatrix, evals: np.ndarray, evecs: np.ndarray) -> np.ndarray:
@@ -130,17 +130,63 @@ def _nearest(W: sp.spmatrix, M: np.ndarray, k: int, tau: float, tol: float, coor
     return evals[order], psi[:, order] / d[:, None]
 
 
+def can_fork() -> bool:
+    """Whether work may be split with a forked child process here: Linux, two or more CPUs
+    available, no other Python thread running (forking is only safe while no other thread can hold
+    a lock the child would need), not a daemonic pool worker, and not told to use one thread
+    (``OPENBLAS_NUM_THREADS``/``OMP_NUM_THREADS`` = 1: a worker of a pool that shares out the cores)."""
+    one_thread = os.environ.get("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS")) == "1"
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return (sys.platform.startswith("linux") and cpus >= 2 and not one_thread and threading.active_count() == 1
+            and not mp.current_process().daemon)
+
+
 def _slicing_pays(workers: int | None, n: int, k: int) -> bool:
     if workers is not None:
         if workers not in (1, 2):
             raise ValueError(f"workers must be None, 1 or 2, got {workers}")
         return workers == 2 and "fork" in mp.get_all_start_methods()
-    # Forking is only safe while no other thread can hold a lock the child would need; a process
-    # told to use one thread (a worker of a pool that shares out the cores) keeps to one core.
-    one_thread = os.environ.get("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS")) == "1"
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return (sys.platform.startswith("linux") and cpus >= 2 and not one_thread and threading.active_count() == 1
-            and k >= 40 and n >= 2000 and not mp.current_process().daemon)
+    return k >= 40 and n >= 2000 and can_fork()
+
+
+@contextlib.contextmanager
+def forked(fn, *args):
+    """Run ``fn(*args)`` in a forked child process while the ``with`` block runs.
+
+    Yields ``result()``, which waits for the child and returns what ``fn`` returned, the exception
+    it raised, or ``None`` if the child died. Leaving the block before ``result()`` has returned
+    (an error, an interrupt) stops the child; the child is always reaped.
+    """
+    ctx = mp.get_context("fork")
+    receive, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_child_main, args=(send, fn, args), daemon=True)
+    child.start()
+    send.close()
+    got: list = []
+
+    def result():
+        try:
+            got.append(receive.recv())
+        except EOFError:  # the child died (killed, out of memory)
+            got.append(None)
+        return got[0]
+
+    try:
+        yield result
+    finally:
+        receive.close()
+        if not got:
+            child.terminate()
+        child.join()
+
+
+def _child_main(send, fn, args) -> None:
+    try:
+        send.send(fn(*args))
+    except Exception as exc:  # reported to the parent, which decides what to do
+        send.send(exc)
+    finally:
+        send.close()
 
 
 def _slice_plan(k: int, area: float) -> tuple[int, float, int]:
@@ -160,34 +206,13 @@ def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float,
     k_low, tau, c = _slice_plan(k, float(M.sum()))
     if c >= W.shape[0] - 1:
         return None
-    ctx = mp.get_context("fork")
-    receive, send = ctx.Pipe(duplex=False)
     # Each process gets one BLAS thread: two processes on two cores, no oversubscription.
-    with _single_threaded_blas():
-        child = ctx.Process(target=_slice_child, args=(send, W, M, c, tau, tol, coords), daemon=True)
-        child.start()
-        send.close()
-        try:
-            low = _nearest(W, M, k_low, -sigma, tol, coords)
-            try:
-                high = receive.recv()
-            except EOFError:  # the child died (killed, out of memory)
-                high = None
-        finally:
-            receive.close()
-            child.join()
-    if not isinstance(high, tuple):
+    with single_threaded_blas(), forked(_nearest, W, M, c, tau, tol, coords) as upper:
+        low = _nearest(W, M, k_low, -sigma, tol, coords)
+        high = upper()
+    if not isinstance(high, tuple):  # the upper slice failed: one slice instead
         return None
     return _stitch(low, high, tau, k)
-
-
-def _slice_child(send, W, M, c, tau, tol, coords) -> None:
-    try:
-        send.send(_nearest(W, M, c, tau, tol, coords))
-    except Exception as exc:  # reported to the parent, which falls back to one slice
-        send.send(exc)
-    finally:
-        send.close()
 
 
 def _guard(count: int) -> int:
@@ -229,7 +254,7 @@ def _stitch(low: tuple[np.ndarray, np.ndarray], high: tuple[np.ndarray, np.ndarr
 
 
 @contextlib.contextmanager
-def _single_threaded_blas():
+def single_threaded_blas():
     """Limit every loaded OpenBLAS (NumPy's and SciPy's copies) to one thread, then restore it.
 
     What threadpoolctl does, for the two libraries NumPy and SciPy wheels ship; anything else is

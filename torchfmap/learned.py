@@ -24,7 +24,7 @@ from .fmap.refine import zoomout
 from .gradients import diffusion_operators
 from .pipeline import MatchResult, match_shapes, step_timer, zoomout_sample_sets
 from .shape import Shape
-from .spectral import compute_basis
+from .spectral import compute_bases
 
 __all__ = ["load_model", "match_with_model", "zoomout_size", "PRETRAINED_DIR"]
 
@@ -238,7 +238,7 @@ def match_with_model(
     t = tick("fmap" if len(candidates) == 1 else "rotations", t)
     if zoomout_to:
         if zoomout_to > k_eig:
-            bx, by = compute_basis(X, zoomout_to, cache=cache, dtype=dtype, device=device), compute_basis(Y, zoomout_to, cache=cache, dtype=dtype, device=device)
+            bx, by = compute_bases([X, Y], zoomout_to, cache=cache, dtype=dtype, device=device)
             ev_x, ev_y, mass_y = bx.evecs, by.evecs, by.mass
         samples = zoomout_sample_sets(X, Y, zoomout_samples, device=device)
         refined = [zoomout(c, ev_x, ev_y, mass_y, k_final=int(zoomout_to), step=zoomout_step, samples=samples, return_p2p=True)
@@ -255,7 +255,7 @@ def match_with_model(
     if with_classical:
         classical = match_shapes(source, target, cache=cache)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
-        bx, by = compute_basis(X, k_s, cache=cache), compute_basis(Y, k_s, cache=cache)
+        bx, by = compute_bases([X, Y], k_s, cache=cache)
         best, vals = select_pointmap([p2p, torch.as_tensor(classical.p2p)], bx.evecs, by.evecs, by.mass)
         scores = {"model": vals[0], "classical": vals[1]}
         if best == 1:

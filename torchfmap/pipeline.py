@@ -13,7 +13,7 @@ from .fmap.refine import icp_refine, zoomout
 from .fmap.solve import descriptor_commutativity_operators, orientation_operators, solve_fmap
 from .sampling import farthest_point_sampling
 from .shape import Shape
-from .spectral import SpectralBasis, compute_basis
+from .spectral import SpectralBasis, compute_bases
 
 __all__ = ["MatchResult", "match_shapes", "spectral_descriptors"]
 
@@ -128,7 +128,7 @@ def match_shapes(
     t = time.perf_counter()
     # X = target, Y = source: p2p_yx is then "for each source vertex, its target vertex".
     X, Y = target.normalized(area=True, center=True), source.normalized(area=True, center=True)
-    bx, by = compute_basis(X, k_basis, cache=cache), compute_basis(Y, k_basis, cache=cache)
+    bx, by = compute_bases([X, Y], k_basis, cache=cache)
     t = tick("bases", t)
     bx0, by0 = bx.truncate(k_init), by.truncate(k_init)
     dx = spectral_descriptors(bx, descriptors, n_descr, descr_step)

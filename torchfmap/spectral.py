@@ -6,6 +6,7 @@ A :class:`SpectralBasis` holds ``evals`` ``[k]`` (ascending, units 1/area), ``ev
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,11 +14,11 @@ import scipy.sparse as sp
 import torch
 
 from .cache import cache_key, load_entry, save_entry
-from .eigensolver import eigsh_smallest
+from .eigensolver import can_fork, eigsh_smallest, forked, single_threaded_blas
 from .operators import laplacian_and_mass
 from .shape import Shape
 
-__all__ = ["SpectralBasis", "compute_basis", "project", "reconstruct"]
+__all__ = ["SpectralBasis", "compute_basis", "compute_bases", "project", "reconstruct"]
 
 
 @dataclass
@@ -77,7 +78,8 @@ def reconstruct(a: torch.Tensor, evecs: torch.Tensor) -> torch.Tensor:
     return evecs @ a
 
 
-def _solve(shape: Shape, k: int, laplacian: str, mass: str, potential: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _solve(shape: Shape, k: int, laplacian: str, mass: str, potential: np.ndarray | None,
+           workers: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     W, M = laplacian_and_mass(shape, laplacian=laplacian, mass=mass)
     if k >= shape.n_verts:
         raise ValueError(f"k={k} eigenpairs requested but {shape._label()} has only {shape.n_verts} vertices (k ≤ n − 1)")
@@ -85,7 +87,9 @@ def _solve(shape: Shape, k: int, laplacian: str, mass: str, potential: np.ndarra
         # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.
         Mdiag = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
         W = (W + sp.diags(Mdiag * potential)).tocsr()
-    evals, evecs = eigsh_smallest(W, M, k, coords=np.asarray(shape.verts))
+    # A potential lifts the spectrum off Weyl's law, which places the spectrum slices: one slice.
+    workers = 1 if potential is not None else workers
+    evals, evecs = eigsh_smallest(W, M, k, coords=np.asarray(shape.verts), workers=workers)
     lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
     return evals, evecs, lumped
 
@@ -118,19 +122,84 @@ def compute_basis(
     Returns:
         :class:`SpectralBasis` with ``evals`` ``[k]``, ``evecs`` ``[n, k]``, ``mass`` ``[n]``.
     """
+    key = _basis_key(shape, laplacian, mass, potential)
+    arrays = _cached(key, k, cache_dir) if cache else None
+    if arrays is None:
+        arrays = _solve(shape, k, laplacian, mass, potential)
+        if cache:
+            _store(key, arrays, cache_dir)
+    return _to_basis(arrays, dtype, device)
+
+
+def compute_bases(
+    shapes: Sequence[Shape],
+    k: int,
+    *,
+    laplacian: str = "cotan",
+    mass: str = "lumped",
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    cache: bool = True,
+    cache_dir: str | os.PathLike | None = None,
+) -> list[SpectralBasis]:
+    """:func:`compute_basis` of each shape, the same results, two shapes at a time where possible.
+
+    Where two or more bases have to be computed and :func:`torchfmap.eigensolver.can_fork` allows
+    it, each pair is solved at once, one in a forked child process, one BLAS thread each (on two
+    cores this beats two bases one after the other, each split in two spectrum slices, since
+    slices cost extra solves).
+
+    Returns:
+        one :class:`SpectralBasis` per shape, in order.
+    """
+    keys = [_basis_key(s, laplacian, mass, None) for s in shapes]
+    arrays = [_cached(key, k, cache_dir) if cache else None for key in keys]
+    todo = [i for i, a in enumerate(arrays) if a is None]
+    while todo:
+        i = todo.pop(0)
+        if todo and can_fork():
+            j = todo.pop(0)
+            with single_threaded_blas(), forked(_solve, shapes[j], k, laplacian, mass, None, 1) as other:
+                arrays[i] = _solve(shapes[i], k, laplacian, mass, None, 1)
+                arrays[j] = other()
+            if isinstance(arrays[j], Exception):
+                raise arrays[j]
+            if arrays[j] is None:  # the child died: solve here
+                arrays[j] = _solve(shapes[j], k, laplacian, mass, None)
+            done = (i, j)
+        else:
+            arrays[i] = _solve(shapes[i], k, laplacian, mass, None)
+            done = (i,)
+        if cache:
+            for d in done:
+                _store(keys[d], arrays[d], cache_dir)
+    return [_to_basis(a, dtype, device) for a in arrays]
+
+
+def _basis_key(shape: Shape, laplacian: str, mass: str, potential: np.ndarray | None) -> str:
     params = {"laplacian": laplacian, "mass": mass}
     if potential is not None:
         potential = np.asarray(potential, dtype=np.float64)
         if potential.shape != (shape.n_verts,):
             raise ValueError(f"potential must have shape [{shape.n_verts}], got {list(potential.shape)}")
         params["potential"] = __import__("hashlib").sha256(potential.tobytes()).hexdigest()
-    key = cache_key("basis", shape.verts, shape.faces, params)
-    entry = load_entry(key, cache_dir) if cache else None
-    if entry is not None and entry["evals"].shape[0] >= k:
-        evals, evecs, lumped = entry["evals"][:k], entry["evecs"][:, :k], entry["mass"]
-    else:
-        evals, evecs, lumped = _solve(shape, k, laplacian, mass, potential)
-        if cache:
-            save_entry(key, {"evals": evals, "evecs": evecs, "mass": lumped}, cache_dir)
+    return cache_key("basis", shape.verts, shape.faces, params)
+
+
+def _cached(key: str, k: int, cache_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A cached basis with at least ``k`` pairs, truncated to ``k``, or ``None``."""
+    entry = load_entry(key, cache_dir)
+    if entry is None or entry["evals"].shape[0] < k:
+        return None
+    return entry["evals"][:k], entry["evecs"][:, :k], entry["mass"]
+
+
+def _store(key: str, arrays: tuple[np.ndarray, np.ndarray, np.ndarray], cache_dir) -> None:
+    evals, evecs, lumped = arrays
+    save_entry(key, {"evals": evals, "evecs": evecs, "mass": lumped}, cache_dir)
+
+
+def _to_basis(arrays: tuple[np.ndarray, np.ndarray, np.ndarray], dtype: torch.dtype, device) -> SpectralBasis:
     to = dict(dtype=dtype, device=device)
+    evals, evecs, lumped = arrays
     return SpectralBasis(torch.as_tensor(evals, **to), torch.as_tensor(evecs, **to), torch.as_tensor(lumped, **to))
