@@ -257,6 +257,8 @@ def test_compute_bases_two_at_a_time(tmp_cache, make_bumpy_sphere, count_solves)
     again = compute_bases(shapes, 20)
     assert count_solves == []
     assert all(torch.equal(a.evecs, b.evecs) for a, b in zip(out, again))
+    twice = compute_bases([shapes[0], shapes[0]], 20, cache=False)  # a repeated shape is solved once
+    assert count_solves == [20] and torch.equal(twice[0].evecs, twice[1].evecs)
 
 
 def test_compute_bases_raises_the_error_of_either_shape(tmp_cache, make_bumpy_sphere, make_icosphere):

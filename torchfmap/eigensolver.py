@@ -23,8 +23,10 @@ import contextlib
 import ctypes
 import multiprocessing as mp
 import os
+import signal
 import sys
 import threading
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import scipy.linalg as sla
@@ -150,7 +152,7 @@ def _slicing_pays(workers: int | None, n: int, k: int) -> bool:
 
 
 @contextlib.contextmanager
-def forked(fn, *args):
+def forked(fn: Callable, *args) -> Iterator[Callable[[], object]]:
     """Run ``fn(*args)`` in a forked child process while the ``with`` block runs.
 
     Yields ``result()``, which waits for the child and returns what ``fn`` returned, the exception
@@ -180,7 +182,9 @@ def forked(fn, *args):
         child.join()
 
 
-def _child_main(send, fn, args) -> None:
+def _child_main(send, fn: Callable, args: tuple) -> None:
+    # Ctrl-C reaches the whole process group: the parent decides, and stops this child itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         send.send(fn(*args))
     except Exception as exc:  # reported to the parent, which decides what to do
@@ -254,7 +258,7 @@ def _stitch(low: tuple[np.ndarray, np.ndarray], high: tuple[np.ndarray, np.ndarr
 
 
 @contextlib.contextmanager
-def single_threaded_blas():
+def single_threaded_blas() -> Iterator[None]:
     """Limit every loaded OpenBLAS (NumPy's and SciPy's copies) to one thread, then restore it.
 
     What threadpoolctl does, for the two libraries NumPy and SciPy wheels ship; anything else is

@@ -147,14 +147,19 @@ def compute_bases(
     Where two or more bases have to be computed and :func:`torchfmap.eigensolver.can_fork` allows
     it, each pair is solved at once, one in a forked child process, one BLAS thread each (on two
     cores this beats two bases one after the other, each split in two spectrum slices, since
-    slices cost extra solves).
+    slices cost extra solves). A shape given twice is solved once.
+
+    Args:
+        shapes: meshes or point clouds; k: eigenpairs per shape (``k ≤ n − 1`` for each).
+        laplacian, mass, dtype, device, cache, cache_dir: as for :func:`compute_basis`.
 
     Returns:
         one :class:`SpectralBasis` per shape, in order.
     """
     keys = [_basis_key(s, laplacian, mass, None) for s in shapes]
     arrays = [_cached(key, k, cache_dir) if cache else None for key in keys]
-    todo = [i for i, a in enumerate(arrays) if a is None]
+    first = {key: i for i, key in reversed(list(enumerate(keys)))}  # a repeated shape's first index
+    todo = [i for i, a in enumerate(arrays) if a is None and first[keys[i]] == i]
     while todo:
         i = todo.pop(0)
         if todo and can_fork():
@@ -173,7 +178,7 @@ def compute_bases(
         if cache:
             for d in done:
                 _store(keys[d], arrays[d], cache_dir)
-    return [_to_basis(a, dtype, device) for a in arrays]
+    return [_to_basis(arrays[first[key]] if arrays[i] is None else arrays[i], dtype, device) for i, key in enumerate(keys)]
 
 
 def _basis_key(shape: Shape, laplacian: str, mass: str, potential: np.ndarray | None) -> str:
