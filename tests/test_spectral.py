@@ -373,3 +373,25 @@ def test_failing_lower_slice_stops_the_child(make_bumpy_sphere, monkeypatch):
     import multiprocessing as mp
 
     assert not mp.active_children()  # the upper slice's process was stopped and reaped
+
+
+def test_can_fork_declines_with_threads_or_one_thread_pools(monkeypatch):
+    import threading
+
+    from torchfmap.eigensolver import can_fork
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    base = can_fork()  # True on a Linux machine with two or more CPUs
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    assert not can_fork()
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS")
+    release = threading.Event()
+    other = threading.Thread(target=release.wait)
+    other.start()
+    try:
+        assert not can_fork()  # another Python thread could hold a lock the child would need
+    finally:
+        release.set()
+        other.join()
+    assert can_fork() == base

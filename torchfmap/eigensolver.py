@@ -14,7 +14,7 @@ matrix–vector products), which a second BLAS thread speeds up only 1.45×. Wit
 spectrum is therefore cut in two slices solved at the same time, one BLAS thread each: the lower
 one here, the upper one (eigenvalues nearest a shift placed by Weyl's law) in a forked process.
 Each has a bit more than half the pairs; together they need about 25 % more solves than one slice
-but finish 1.1–1.35× sooner. The slices overlap, and they are stitched at a gap of the overlap
+but finish 1.1–1.3× sooner. The slices overlap, and they are stitched at a gap of the overlap
 where both are complete.
 """
 from __future__ import annotations
