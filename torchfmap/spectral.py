@@ -157,28 +157,28 @@ def compute_bases(
         one :class:`SpectralBasis` per shape, in order.
     """
     keys = [_basis_key(s, laplacian, mass, None) for s in shapes]
-    arrays = [_cached(key, k, cache_dir) if cache else None for key in keys]
-    first = {key: i for i, key in reversed(list(enumerate(keys)))}  # a repeated shape's first index
-    todo = [i for i, a in enumerate(arrays) if a is None and first[keys[i]] == i]
+    shape_of = dict(zip(keys, shapes))  # one shape per distinct key: a repeated shape is solved once
+    arrays = {key: _cached(key, k, cache_dir) if cache else None for key in shape_of}
+    todo = [key for key, a in arrays.items() if a is None]
     while todo:
-        i = todo.pop(0)
+        a = todo.pop(0)
         if todo and can_fork():
-            j = todo.pop(0)
-            with single_threaded_blas(), forked(_solve, shapes[j], k, laplacian, mass, None, 1) as other:
-                arrays[i] = _solve(shapes[i], k, laplacian, mass, None, 1)
-                arrays[j] = other()
-            if isinstance(arrays[j], Exception):
-                raise arrays[j]
-            if arrays[j] is None:  # the child died: solve here
-                arrays[j] = _solve(shapes[j], k, laplacian, mass, None)
-            done = (i, j)
+            b = todo.pop(0)
+            with single_threaded_blas(), forked(_solve, shape_of[b], k, laplacian, mass, None, 1) as other:
+                arrays[a] = _solve(shape_of[a], k, laplacian, mass, None, 1)
+                arrays[b] = other()
+            if isinstance(arrays[b], Exception):
+                raise arrays[b]
+            if arrays[b] is None:  # the child died: solve here
+                arrays[b] = _solve(shape_of[b], k, laplacian, mass, None)
+            done = (a, b)
         else:
-            arrays[i] = _solve(shapes[i], k, laplacian, mass, None)
-            done = (i,)
+            arrays[a] = _solve(shape_of[a], k, laplacian, mass, None)
+            done = (a,)
         if cache:
-            for d in done:
-                _store(keys[d], arrays[d], cache_dir)
-    return [_to_basis(arrays[first[key]] if arrays[i] is None else arrays[i], dtype, device) for i, key in enumerate(keys)]
+            for key in done:
+                _store(key, arrays[key], cache_dir)
+    return [_to_basis(arrays[key], dtype, device) for key in keys]
 
 
 def _basis_key(shape: Shape, laplacian: str, mass: str, potential: np.ndarray | None) -> str:
