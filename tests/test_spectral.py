@@ -395,3 +395,72 @@ def test_can_fork_declines_with_threads_or_one_thread_pools(monkeypatch):
         release.set()
         other.join()
     assert can_fork() == base
+
+
+def _diagonal_op(d):
+    return lambda x: d * x
+
+
+def test_lanczos_finds_the_largest_magnitude_eigenvalues_of_a_known_spectrum():
+    from torchfmap.eigensolver import _lanczos
+
+    rng = np.random.default_rng(3)
+    d = np.concatenate([rng.uniform(-1, 1, 1500), [5.0, -4.0, 3.5, -3.0, 2.5]])  # both signs, as an interior shift gives
+    theta, y = _lanczos(_diagonal_op(d), len(d), 5, 1e-12, rng.standard_normal(len(d)))
+    np.testing.assert_allclose(np.sort(theta), [-4.0, -3.0, 2.5, 3.5, 5.0], rtol=1e-12)
+    # eigenvectors of a diagonal operator are coordinate vectors
+    np.testing.assert_allclose(np.abs(y[len(d) - 5 :, np.argsort(-np.abs(theta))]).max(0), 1.0, atol=1e-10)
+    np.testing.assert_allclose(y.T @ y, np.eye(5), atol=1e-12)
+
+
+def test_lanczos_goes_on_past_an_invariant_subspace():
+    from torchfmap.eigensolver import _lanczos
+
+    d = np.linspace(0.0, 1.0, 400)
+    d[:4] = [10.0, 9.0, 8.0, 7.0]
+    v0 = np.zeros(400)
+    v0[:2] = 1.0  # spans an invariant subspace of dimension 2: the Krylov space stops growing
+    theta, _ = _lanczos(_diagonal_op(d), 400, 4, 1e-12, v0)
+    np.testing.assert_allclose(np.sort(theta), [7.0, 8.0, 9.0, 10.0], rtol=1e-12)
+
+
+def test_lanczos_that_does_not_converge_returns_none():
+    from torchfmap.eigensolver import _lanczos
+
+    # 200 wanted values of a dense cluster: no Krylov space of 3k + 60 steps resolves them
+    d = 1.0 + 1e-3 * np.random.default_rng(0).random(20000)
+    assert _lanczos(_diagonal_op(d), len(d), 200, 1e-12, np.ones(len(d))) is None
+
+
+def test_symmetric_mesh_falls_back_to_arpack_and_asymmetric_one_does_not(make_icosphere, make_bumpy_sphere, monkeypatch):
+    """Single-vector Lanczos misses copies of exactly repeated eigenvalues (it found 42 of the
+    icosphere's first 50 correctly), so a result with repeated eigenvalues is redone by ARPACK."""
+    import torchfmap.eigensolver as es
+
+    arpack = []
+    real_eigsh = es.spla.eigsh
+    monkeypatch.setattr(es.spla, "eigsh", lambda *a, **kw: arpack.append(a[1]) or real_eigsh(*a, **kw))
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ev, phi = eigsh_smallest(W, M, 60, workers=1)
+    assert arpack == []
+    ref = sla.eigh(W.toarray(), np.diag(M), subset_by_index=[0, 59], eigvals_only=True)
+    np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-9)
+    assert relative_residuals(W, M, ev, phi).max() < 1e-8
+    s = make_icosphere(4)
+    W, M = laplacian_and_mass(s)
+    ev, _ = eigsh_smallest(W, M, 50, workers=1)
+    assert arpack == [50]
+    assert es._has_repeated(ev) and not es._has_repeated(ref)
+
+
+def test_unconverged_lanczos_falls_back_to_arpack(make_bumpy_sphere, monkeypatch):
+    import torchfmap.eigensolver as es
+
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ref, _ = eigsh_smallest(W, M, 40, workers=1)
+    monkeypatch.setattr(es, "_lanczos", lambda *a: None)
+    ev, phi = eigsh_smallest(W, M, 40, workers=1)
+    np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-10)
+    assert relative_residuals(W, M, ev, phi).max() < 1e-8

@@ -1,21 +1,26 @@
 """Generalized sparse symmetric eigensolver for ``W φ = λ M φ`` (smallest eigenvalues).
 
-Shift-invert Lanczos (ARPACK) on the symmetrically scaled standard problem
-``M^-½ W M^-½ ψ = λ ψ`` with one sparse LU factorisation of ``W + σM``. Compared with
-``eigsh(W, k, M, sigma=...)`` this drops ARPACK's B-inner products and its generalized-mode
-bookkeeping, and, given vertex positions, also tries a geometric nested-dissection order
-(:mod:`torchfmap.ordering`) without pivoting (``W + σM`` is SPD) and keeps whichever ordering
-fills the factors less (``benchmarks/basis.py`` has the timings). A smaller Lanczos basis
-(``ncv ≈ 1.6k``) was faster still but lost copies of repeated eigenvalues on symmetric meshes, and
-a block Krylov variant with BLAS-3 orthogonalisation needed about twice as many solves.
+Shift-invert Lanczos on the symmetrically scaled standard problem ``M^-½ W M^-½ ψ = λ ψ`` with one
+sparse LU factorisation of ``W + σM``. Compared with ``eigsh(W, k, M, sigma=...)`` this drops the
+B-inner products and the generalized-mode bookkeeping, and, given vertex positions, also tries a
+geometric nested-dissection order (:mod:`torchfmap.ordering`) without pivoting (``W + σM`` is SPD)
+and keeps whichever ordering fills the factors less (``benchmarks/basis.py`` has the timings).
 
-Most of ARPACK's time goes into orthogonalising against its Lanczos basis (memory-bound
-matrix–vector products), which a second BLAS thread speeds up only 1.45×. With two free CPUs the
-spectrum is therefore cut in two slices solved at the same time, one BLAS thread each: the lower
+The Lanczos iteration is our own (:func:`_lanczos`), without restarts: each vector is
+orthogonalised once against the basis, after the three-term recurrence, and the basis is rotated
+only once at the end. ARPACK's implicit restarts, which spend most of its time re-orthogonalising
+and rotating a basis of ``2k + 20`` vectors, needed about 280 solves for ``k = 100`` where this
+needs about 250, and twice the time per step. Single-vector Lanczos can miss copies of exactly
+repeated eigenvalues (symmetric meshes: an icosphere, a surface of revolution), so a result that
+shows repeated eigenvalues is redone with ARPACK on the same factorisation. Block Krylov variants
+(block 2–8) needed 10–50 % more solves and OpenBLAS's two-thread tall-skinny products were slower
+than its matrix–vector ones.
+
+The orthogonalisation is memory-bound and grows with the square of the basis size, so with two free
+CPUs the spectrum is cut in two slices solved at the same time, one BLAS thread each: the lower
 one here, the upper one (eigenvalues nearest a shift placed by Weyl's law) in a forked process.
-Each has a bit more than half the pairs; together they need about 25 % more solves than one slice
-but finish 1.1–1.3× sooner. The slices overlap, and they are stitched at a gap of the overlap
-where both are complete.
+Each has a bit more than half the pairs. The slices overlap, and they are stitched at a gap of the
+overlap where both are complete.
 """
 from __future__ import annotations
 
@@ -117,19 +122,94 @@ def eigsh_smallest(
 def _nearest(W: sp.spmatrix, M: np.ndarray, k: int, tau: float, tol: float, coords: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` eigenpairs of ``W φ = λ M φ`` (lumped ``M`` ``[n]``) with ``λ`` nearest ``tau``, ascending.
 
-    Lanczos on ``M^-½ (W − τM)⁻¹ M^-½``, whose largest-magnitude eigenvalues are ``1 / (λ − τ)``.
+    Lanczos on ``M^-½ (W − τM)⁻¹ M^-½``, whose largest-magnitude eigenvalues are ``1 / (λ − τ)``:
+    :func:`_lanczos` first, ARPACK on the same factorisation where that does not converge or the
+    mesh looks symmetric (see :func:`_has_repeated`).
     """
     n = W.shape[0]
     solve = _shifted_solver(W - tau * sp.diags(M), coords, spd=tau < 0)
     d = np.sqrt(M)
-    op = spla.LinearOperator((n, n), matvec=lambda x: d * solve(d * x), dtype=np.float64)
+
+    def op(x: np.ndarray) -> np.ndarray:
+        return d * solve(d * x)
+
     # A seeded random start makes runs repeatable. It must not be an eigenvector (the constant
     # mode would be): Lanczos from an invariant subspace silently loses repeated eigenvalues.
     v0 = np.random.default_rng(0).standard_normal(n)
-    nu, psi = spla.eigsh(op, k, which="LM", ncv=min(n, 2 * k + 20), tol=tol, v0=v0)
+    found = _lanczos(op, n, k, tol, v0)
+    if found is None or _has_repeated(tau + 1.0 / found[0]):
+        nu, psi = spla.eigsh(
+            spla.LinearOperator((n, n), matvec=op, dtype=np.float64), k, which="LM", ncv=min(n, 2 * k + 20), tol=tol, v0=v0
+        )
+    else:
+        nu, psi = found
     evals = tau + 1.0 / nu
     order = np.argsort(evals)
     return evals[order], psi[:, order] / d[:, None]
+
+
+def _lanczos(op: Callable[[np.ndarray], np.ndarray], n: int, k: int, tol: float, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ``k`` largest-magnitude eigenpairs ``(θ [k], y [n, k])`` of the symmetric operator ``op``,
+    or ``None`` if they have not converged within ``3k + 60`` steps.
+
+    Lanczos without restarts, with full reorthogonalisation: after the three-term recurrence one
+    classical Gram–Schmidt pass against the whole basis, and a second one only where the first
+    removed much (the "twice is enough" test). ARPACK's implicit restarts spend most of its time
+    re-orthogonalising and rotating its basis; here each vector is orthogonalised once, with two
+    memory-bound matrix–vector products, and the basis is only rotated once, at the end, by a
+    matrix product. A pair has converged when its Ritz estimate ``|β e_mᵀ s|`` is at most
+    ``tol |θ|`` (ARPACK's test).
+
+    Single-vector Lanczos finds copies of an exactly repeated eigenvalue only through rounding
+    errors, so it can miss some; callers check with :func:`_has_repeated`.
+    """
+    steps = min(n, 3 * k + 60)
+    V = np.empty((steps + 1, n))
+    alpha, beta = np.zeros(steps), np.zeros(steps)
+    V[0] = v0 / np.linalg.norm(v0)
+    check = min(steps, 2 * k)
+    every = max(4, k // 16)
+    rng = np.random.default_rng(1)
+    for j in range(steps):
+        w = op(V[j])
+        a = V[j] @ w
+        w -= a * V[j]
+        if j:
+            w -= beta[j - 1] * V[j - 1]
+        norm0 = np.linalg.norm(w)
+        basis = V[: j + 1]
+        for _ in range(2):
+            h = basis @ w
+            w -= h @ basis
+            a += h[j]
+            norm = np.linalg.norm(w)
+            if norm > 0.717 * norm0:
+                break
+            norm0 = norm
+        alpha[j] = a
+        if norm <= 1e-12 * max(abs(a), 1e-300):
+            # An invariant subspace: go on from a new random direction (β = 0 splits T).
+            w = rng.standard_normal(n)
+            for _ in range(2):
+                w -= (basis @ w) @ basis
+            beta[j], V[j + 1] = 0.0, w / np.linalg.norm(w)
+        else:
+            beta[j], V[j + 1] = norm, w / norm
+        m = j + 1
+        if m == check or m == steps:
+            theta, S = sla.eigh_tridiagonal(alpha[:m], beta[: m - 1])
+            top = np.argsort(-np.abs(theta))[:k]
+            if np.all(np.abs(beta[j] * S[-1, top]) <= tol * np.abs(theta[top])):
+                return theta[top], (S[:, top].T @ V[:m]).T
+            check = min(steps, m + every)
+    return None
+
+
+def _has_repeated(evals: np.ndarray) -> bool:
+    """Whether two of ``evals`` agree to 1e-9 of the largest: a symmetric mesh, whose repeated
+    eigenvalues single-vector Lanczos may have found only some copies of."""
+    e = np.sort(evals)
+    return bool(np.any(np.diff(e) <= 1e-9 * np.abs(e).max()))
 
 
 def can_fork() -> bool:
