@@ -87,10 +87,10 @@ def bench(shape: Shape, k: int, repeat: int) -> dict:
     t_ours, t_one, t_scipy = [], [], []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        ev, phi = eigsh_smallest(W, mass, k, coords=shape.verts)
+        ev, phi = eigsh_smallest(W, mass, k)
         t_ours.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        eigsh_smallest(W, mass, k, coords=shape.verts, workers=1)
+        eigsh_smallest(W, mass, k, workers=1)
         t_one.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         ev_s, phi_s = spla.eigsh(W, k, sp.diags(mass), sigma=-0.01)

@@ -10,7 +10,6 @@ import torch
 
 from torchfmap import Shape, compute_basis, laplacian_and_mass, load_shape
 from torchfmap.eigensolver import _shifted_solver, eigsh_smallest, relative_residuals
-from torchfmap.ordering import nested_dissection
 
 # Unit sphere: λ = l(l+1) with multiplicity 2l+1; l = 0..4 gives exactly 25 eigenvalues.
 SPHERE_25 = np.concatenate([np.full(2 * l + 1, l * (l + 1.0)) for l in range(5)])
@@ -171,13 +170,11 @@ def test_fem_sphere_spectrum(sphere_spectra):
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-@pytest.mark.parametrize("ordering", ["colamd", "nested-dissection"])
 @pytest.mark.parametrize("mass, k", [("fem", 25), ("lumped", 50)])
-def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k, ordering, workers):
+def test_repeated_eigenvalues_on_symmetric_mesh(make_icosphere, mass, k, workers):
     s = make_icosphere(4)
     W, M = laplacian_and_mass(s, mass=mass)
-    # workers=2 (lumped mass): two spectrum slices, stitched between the 13-fold l = 6 cluster's neighbours
-    ev, _ = eigsh_smallest(W, M, k, coords=s.verts if ordering == "nested-dissection" else None, workers=workers)
+    ev, _ = eigsh_smallest(W, M, k, workers=workers)
     Mm = sp.diags(M) if isinstance(M, np.ndarray) else M
     # Dense reference: scipy's own eigsh(sigma=...) sometimes drops a copy of a repeated eigenvalue
     # here (seen once with FEM mass: 4 copies of a 5-fold one), a dense solve never does.
@@ -221,78 +218,75 @@ def test_faust_matches_scipy(faust_dir):
     assert abs(ev[0] - ref[0]) <= 1e-8 * ref[1]
 
 
-def test_sparser_ordering_is_kept(make_icosphere, monkeypatch):
-    """Of COLAMD and nested dissection, the solver keeps the factorisation with less fill."""
+def test_shifted_solver_counts_the_eigenvalues_below_the_shift(make_icosphere, make_bumpy_sphere):
+    s = make_icosphere(3)
+    W, M = laplacian_and_mass(s)
+    A = (W - 5.0 * sp.diags(M)).tocsc()  # between the sphere's eigenvalues ≈ 2 (×3) and ≈ 6: indefinite
+    solve, below = _shifted_solver(A)
+    assert below == 4  # λ = 0 and the three λ ≈ 2
+    b = np.random.default_rng(0).standard_normal(s.n_verts)
+    np.testing.assert_allclose(A @ solve(b), b, atol=1e-9 * np.abs(b).max())
+    assert _shifted_solver((W + 1e-3 * sp.diags(M)).tocsc())[1] == 0
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ev = sla.eigh(W.toarray(), np.diag(M), eigvals_only=True)
+    for tau in (0.5 * (ev[37] + ev[38]), 0.5 * (ev[80] + ev[81])):
+        assert _shifted_solver((W - tau * sp.diags(M)).tocsc())[1] == np.count_nonzero(ev < tau)
+
+
+def test_shifted_solver_falls_back_to_pivoting_without_a_count(make_icosphere, monkeypatch):
     import torchfmap.eigensolver as es
 
-    s = make_icosphere(5)
-    W, M = laplacian_and_mass(s)
-    A = (W + 1e-3 * sp.diags(M)).tocsc()
-    factors = []
     real_splu = es.spla.splu
 
-    def spy(B, **kw):
-        lu = real_splu(B, **kw)
-        factors.append((kw.get("permc_spec", "COLAMD"), lu.L.nnz + lu.U.nnz))
-        return lu
+    def no_unpivoted(A, **kw):
+        if kw.get("diag_pivot_thresh") == 0.0:
+            raise RuntimeError("Factor is exactly singular")
+        return real_splu(A, **kw)
 
-    monkeypatch.setattr(es.spla, "splu", spy)
-    solve = _shifted_solver(A, s.verts, spd=True)
-    b = np.random.default_rng(1).standard_normal(s.n_verts)
-    np.testing.assert_allclose(A @ solve(b), b, atol=1e-8 * np.abs(b).max())
-    (_, fill_colamd), (_, fill_nd) = factors
-    kept_nd = not hasattr(solve, "__self__")  # the permuting closure, not SuperLU's bound method
-    assert kept_nd == (fill_nd < fill_colamd)
+    monkeypatch.setattr(es.spla, "splu", no_unpivoted)
+    s = make_icosphere(3)
+    W, M = laplacian_and_mass(s)
+    A = (W - 5.0 * sp.diags(M)).tocsc()
+    solve, below = _shifted_solver(A)
+    assert below is None
+    b = np.random.default_rng(0).standard_normal(s.n_verts)
+    np.testing.assert_allclose(A @ solve(b), b, atol=1e-9 * np.abs(b).max())
+    # no count in the upper slice: the spectrum is solved in one slice, with the same result
+    ref, _ = eigsh_smallest(W, M, 50, workers=1)
+    ev, _ = eigsh_smallest(W, M, 50, workers=2)
+    np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-10)
 
 
-def test_nested_dissection_ordering_cuts_fill(make_icosphere):
+def test_minimum_degree_order_fills_less_than_colamd(make_icosphere):
+    """Why the factorisation is symmetric minimum degree, not SuperLU's default COLAMD."""
     s = make_icosphere(5)  # 10242 vertices
     W, M = laplacian_and_mass(s)
     A = (W + 1e-3 * sp.diags(M)).tocsc()
-    perm = nested_dissection(A, s.verts)
-    np.testing.assert_array_equal(np.sort(perm), np.arange(s.n_verts))
     colamd = spla.splu(A)
-    nd = spla.splu(A[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    assert nd.L.nnz + nd.U.nnz < 0.8 * (colamd.L.nnz + colamd.U.nnz)
-    with pytest.raises(ValueError, match="coords has 3 rows"):
-        nested_dissection(A, s.verts[:3])
+    mmd = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    assert mmd.L.nnz + mmd.U.nnz < 0.8 * (colamd.L.nnz + colamd.U.nnz)
 
 
-def test_nested_dissection_solver_matches_colamd(make_bumpy_sphere):
+def test_indefinite_stiffness_is_refused(make_bumpy_sphere):
     s = make_bumpy_sphere()
     W, M = laplacian_and_mass(s)
-    ev_nd, phi_nd = eigsh_smallest(W, M, 30, coords=s.verts)
-    ev, phi = eigsh_smallest(W, M, 30)
-    np.testing.assert_allclose(ev_nd[1:], ev[1:], rtol=1e-10)
-    assert relative_residuals(W, M, ev_nd, phi_nd).max() < 1e-8
+    with pytest.raises(ValueError, match="negative eigenvalues"):
+        eigsh_smallest((W - 10.0 * sp.diags(M)).tocsr(), M, 40, workers=1)
 
 
-def test_shifted_solver_falls_back_to_pivoting_when_not_spd(make_icosphere, monkeypatch):
+def test_two_slices_match_one_slice(make_bumpy_sphere, monkeypatch):
+    """Spectrum slicing (the upper slice in a forked process) gives the single-slice result."""
     import torchfmap.eigensolver as es
 
-    calls = []
-    real_splu = es.spla.splu
-    monkeypatch.setattr(es.spla, "splu", lambda A, **kw: calls.append(kw) or real_splu(A, **kw))
-    s = make_icosphere(3)
-    W, M = laplacian_and_mass(s)
-    A = (W - 5.0 * sp.diags(M)).tocsc()  # between eigenvalues 2 and 6: indefinite
-    solve = _shifted_solver(A, s.verts, spd=True)
-    # COLAMD, then the unpivoted nested dissection, found not SPD and replaced by a pivoted one
-    assert [c.get("diag_pivot_thresh") for c in calls] == [None, 0.0, None]
-    b = np.random.default_rng(0).standard_normal(s.n_verts)
-    x = solve(b)
-    assert np.linalg.norm(A @ x - b) < 1e-10 * np.linalg.norm(b) * np.abs(A).max() * s.n_verts
-    calls.clear()
-    _shifted_solver((W + 1e-3 * sp.diags(M)).tocsc(), s.verts, spd=True)
-    assert [c.get("diag_pivot_thresh") for c in calls] == [None, 0.0]  # SPD: no pivoted retry
-
-
-def test_two_slices_match_one_slice(make_bumpy_sphere):
-    """Spectrum slicing (the upper slice in a forked process) gives the single-slice result."""
     s = make_bumpy_sphere()
     W, M = laplacian_and_mass(s)
-    ev1, phi1 = eigsh_smallest(W, M, 60, coords=s.verts, workers=1)
-    ev2, phi2 = eigsh_smallest(W, M, 60, coords=s.verts, workers=2)
+    ev1, phi1 = eigsh_smallest(W, M, 60, workers=1)
+    calls = []
+    real_lowest = es._lowest
+    monkeypatch.setattr(es, "_lowest", lambda W, M, k, *a: calls.append(k) or real_lowest(W, M, k, *a))
+    ev2, phi2 = eigsh_smallest(W, M, 60, workers=2)
+    assert calls == [32]  # the lower slice's 30 pairs and 2 guard pairs, and no single-slice retry
     np.testing.assert_allclose(ev2[1:], ev1[1:], rtol=1e-10)
     assert relative_residuals(W, M, ev2, phi2).max() < 1e-8
     assert np.abs(phi2.T @ (M[:, None] * phi2) - np.eye(60)).max() < 1e-10
@@ -300,59 +294,75 @@ def test_two_slices_match_one_slice(make_bumpy_sphere):
     np.testing.assert_allclose(phi2, phi1, atol=1e-6)
 
 
-def test_slices_that_do_not_cover_fall_back(make_bumpy_sphere, monkeypatch):
+def test_slices_that_do_not_overlap_fall_back(make_bumpy_sphere, monkeypatch):
     import torchfmap.eigensolver as es
 
     s = make_bumpy_sphere()
     W, M = laplacian_and_mass(s)
     ref, _ = eigsh_smallest(W, M, 50, workers=1)
     calls = []
-    real_nearest = es._nearest
-    monkeypatch.setattr(es, "_nearest", lambda W, M, k, tau, *a: calls.append(k) or real_nearest(W, M, k, tau, *a))
-    # an upper slice far above the lower one leaves a gap
-    monkeypatch.setattr(es, "_slice_plan", lambda k, area: (30, 100 * ref[-1], 25))
+    real_lowest = es._lowest
+    monkeypatch.setattr(es, "_lowest", lambda W, M, k, *a: calls.append(k) or real_lowest(W, M, k, *a))
+    # the upper slice starts at index 35, far above the lower slice's 20 pairs: a gap
+    monkeypatch.setattr(es, "_slice_plan", lambda k, area: (20, 35, 0.5 * (ref[35] + ref[49])))
     ev, phi = eigsh_smallest(W, M, 50, workers=2)
-    assert calls == [30, 50]  # the lower slice here, then the single-slice solve (the child's call is not seen)
+    assert calls == [22, 50]  # 20 and 2 guard pairs  # the lower slice here, then the single-slice solve
     np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-10)
     assert relative_residuals(W, M, ev, phi).max() < 1e-8
 
 
-def test_failing_child_falls_back(make_bumpy_sphere, monkeypatch):
+@pytest.mark.parametrize("failure", ["raises", "returns None"])
+def test_failing_child_falls_back(make_bumpy_sphere, monkeypatch, failure):
     import torchfmap.eigensolver as es
 
     s = make_bumpy_sphere()
     W, M = laplacian_and_mass(s)
     ref, _ = eigsh_smallest(W, M, 50, workers=1)
-    real_nearest = es._nearest
 
-    def upper_fails(W, M, k, tau, *a):
-        if tau > 0:  # only the upper slice, in the child, is centred above zero
+    def upper_fails(*a):
+        if failure == "raises":
             raise MemoryError("no memory for the upper slice")
-        return real_nearest(W, M, k, tau, *a)
+        return None  # no inertia, no convergence or repeated eigenvalues
 
-    monkeypatch.setattr(es, "_nearest", upper_fails)
+    monkeypatch.setattr(es, "_upper_slice", upper_fails)
     ev, _ = eigsh_smallest(W, M, 50, workers=2)
     np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-10)
 
 
-def test_stitch_cuts_at_the_widest_gap_of_the_overlap():
+def test_upper_slice_indexes_its_pairs_by_inertia(make_bumpy_sphere):
+    from torchfmap.eigensolver import _upper_slice
+
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    ref = sla.eigh(W.toarray(), np.diag(M), subset_by_index=[0, 159], eigvals_only=True)
+    for tau in (0.5 * (ref[45] + ref[46]), ref[60] + 1e-3, 1.3 * ref[70]):  # wherever Weyl's law puts the shift
+        ev, X, first = _upper_slice(W, M, 70, 40, tau, 1e-12)
+        np.testing.assert_allclose(ev, ref[first : first + len(ev)], rtol=1e-9)
+        assert first <= 40 and first + len(ev) >= 70
+        assert relative_residuals(W, M, ev, X).max() < 1e-8
+    # a shift on an eigenvalue makes the operator singular to rounding: refused, never wrong
+    out = _upper_slice(W, M, 70, 40, ref[45], 1e-12)
+    assert out is None or np.allclose(out[0], ref[out[2] : out[2] + len(out[0])], rtol=1e-9)
+
+
+def test_stitch_joins_by_index_at_the_widest_gap_of_the_overlap():
     from torchfmap.eigensolver import _stitch
 
-    vec = lambda lam: np.tile(lam, (3, 1))  # columns tagged by their eigenvalue
-    low = np.array([0.0, 1.0, 2.0, 3.0, 3.1, 3.2, 5.0, 5.5, 6.0])  # trusted below 5.0 (2 guard pairs)
-    high = np.array([2.0, 3.0, 3.1, 3.2, 5.0, 5.5, 6.0, 7.0, 8.0, 9.0, 10.0])  # nearest 6: trusted |λ − 6| < 3
-    ev, X = _stitch((low, vec(low)), (high, vec(high)), 6.0, 9)
-    # overlap (3, 5): the cut falls in the 3.2 → 5 gap, so the 3.1–3.2 cluster comes whole from one slice
-    np.testing.assert_array_equal(ev, [0, 1, 2, 3, 3.1, 3.2, 5, 5.5, 6])
-    np.testing.assert_array_equal(X[0], ev)
-    assert len(_stitch((low, vec(low)), (high, vec(high)), 6.0, 11)[0]) == 11
-    assert _stitch((low, vec(low)), (high, vec(high)), 6.0, 12) is None  # high trusted below 9 only: 11 values
-    far = high + 3.0  # nearest 9: trusted above 6, low trusted below 5: a gap
-    assert _stitch((low, vec(low)), (far, vec(far)), 9.0, 9) is None
-    cluster = np.array([0.0, 1.0, 2.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0])  # low trusted below 3.0
-    high2 = np.array([2.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 4.0, 5.0, 6.0])
-    ev, _ = _stitch((cluster, vec(cluster)), (high2, vec(high2)), 3.5, 9)  # high trusted on (2, 5)
-    np.testing.assert_array_equal(ev, [0, 1, 2, 3, 3, 3, 3, 3, 3])  # the 6 copies all from the upper slice
+    lam = np.array([0, 1, 2, 3, 4, 5, 6, 7, 7.001, 7.002, 10, 11, 12, 13, 14.0])
+    tag = lambda v, sign: np.tile(sign * v, (3, 1))  # columns tagged by eigenvalue and slice
+    low = (lam[:10], tag(lam[:10], 1.0))  # indices 0..9
+    high = (lam[8:13], tag(lam[8:13], -1.0), 8)  # indices 8..12
+    ev, X = _stitch(low, high, 12)
+    # overlap 8, 9: the cut goes above the 7–7.002 cluster, which comes whole from the lower slice
+    np.testing.assert_array_equal(ev, lam[:12])
+    np.testing.assert_array_equal(np.sign(X[0, 1:]), [1.0] * 9 + [-1.0] * 2)
+    assert _stitch(low, high, 14) is None  # high ends at index 12
+    assert _stitch(low, (lam[9:14], tag(lam[9:14], -1.0), 8), 12) is None  # indices off by one: values disagree
+    assert _stitch(low, (lam[10:], tag(lam[10:], -1.0), 10), 12) is None  # no overlap
+    flat = np.array([0, 1, 2, 3, 4, 5, 6, 7, 7, 7, 7, 7, 12, 13, 14.0])
+    assert _stitch((flat[:10], tag(flat[:10], 1.0)), (flat[7:], tag(flat[7:], -1.0), 7), 12) is None  # one cluster
+    ev, X = _stitch(low, (lam, tag(lam, -1.0), 0), 12)  # high from index 0
+    np.testing.assert_array_equal(ev, lam[:12])
 
 
 def test_failing_lower_slice_stops_the_child(make_bumpy_sphere, monkeypatch):
@@ -360,14 +370,11 @@ def test_failing_lower_slice_stops_the_child(make_bumpy_sphere, monkeypatch):
 
     s = make_bumpy_sphere()
     W, M = laplacian_and_mass(s)
-    real_nearest = es._nearest
 
-    def lower_fails(W, M, k, tau, *a):
-        if tau < 0:
-            raise KeyboardInterrupt
-        return real_nearest(W, M, k, tau, *a)
+    def lower_fails(*a):
+        raise KeyboardInterrupt
 
-    monkeypatch.setattr(es, "_nearest", lower_fails)
+    monkeypatch.setattr(es, "_lowest", lower_fails)
     with pytest.raises(KeyboardInterrupt):
         eigsh_smallest(W, M, 50, workers=2)
     import multiprocessing as mp
@@ -406,7 +413,7 @@ def test_lanczos_finds_the_largest_magnitude_eigenvalues_of_a_known_spectrum():
 
     rng = np.random.default_rng(3)
     d = np.concatenate([rng.uniform(-1, 1, 1500), [5.0, -4.0, 3.5, -3.0, 2.5]])  # both signs, as an interior shift gives
-    theta, y = _lanczos(_diagonal_op(d), len(d), 5, 1e-12, rng.standard_normal(len(d)))
+    theta, y = _lanczos(_diagonal_op(d), len(d), (2, 3), 1e-12, rng.standard_normal(len(d)))
     np.testing.assert_allclose(np.sort(theta), [-4.0, -3.0, 2.5, 3.5, 5.0], rtol=1e-12)
     # eigenvectors of a diagonal operator are coordinate vectors
     np.testing.assert_allclose(np.abs(y[len(d) - 5 :, np.argsort(-np.abs(theta))]).max(0), 1.0, atol=1e-10)
@@ -420,7 +427,7 @@ def test_lanczos_goes_on_past_an_invariant_subspace():
     d[:4] = [10.0, 9.0, 8.0, 7.0]
     v0 = np.zeros(400)
     v0[:2] = 1.0  # spans an invariant subspace of dimension 2: the Krylov space stops growing
-    theta, _ = _lanczos(_diagonal_op(d), 400, 4, 1e-12, v0)
+    theta, _ = _lanczos(_diagonal_op(d), 400, (0, 4), 1e-12, v0)
     np.testing.assert_allclose(np.sort(theta), [7.0, 8.0, 9.0, 10.0], rtol=1e-12)
 
 
@@ -429,7 +436,7 @@ def test_lanczos_that_does_not_converge_returns_none():
 
     # 200 wanted values of a dense cluster: no Krylov space of 3k + 60 steps resolves them
     d = 1.0 + 1e-3 * np.random.default_rng(0).random(20000)
-    assert _lanczos(_diagonal_op(d), len(d), 200, 1e-12, np.ones(len(d))) is None
+    assert _lanczos(_diagonal_op(d), len(d), (0, 200), 1e-12, np.ones(len(d))) is None
 
 
 def test_symmetric_mesh_falls_back_to_arpack_and_asymmetric_one_does_not(make_icosphere, make_bumpy_sphere, monkeypatch):
@@ -464,3 +471,12 @@ def test_unconverged_lanczos_falls_back_to_arpack(make_bumpy_sphere, monkeypatch
     ev, phi = eigsh_smallest(W, M, 40, workers=1)
     np.testing.assert_allclose(ev[1:], ref[1:], rtol=1e-10)
     assert relative_residuals(W, M, ev, phi).max() < 1e-8
+
+
+def test_bad_potential_is_refused(make_bumpy_sphere):
+    s = make_bumpy_sphere()
+    for bad, what in [(-np.ones(s.n_verts), "minimum is -1"), (np.ones(5), r"shape \[642\], got \[5\]"), (np.full(s.n_verts, np.nan), "642 non-finite")]:
+        with pytest.raises(ValueError, match=what):
+            compute_basis(s, 10, potential=bad, cache=False)
+    b = compute_basis(s, 10, potential=np.linspace(0, 50, s.n_verts), cache=False)
+    assert b.evals[0] > 0  # a positive potential lifts the constant mode

@@ -1,10 +1,10 @@
 """Generalized sparse symmetric eigensolver for ``W φ = λ M φ`` (smallest eigenvalues).
 
-Shift-invert Lanczos on the symmetrically scaled standard problem ``M^-½ W M^-½ ψ = λ ψ`` with one
-sparse LU factorisation of ``W + σM``. Compared with ``eigsh(W, k, M, sigma=...)`` this drops the
-B-inner products and the generalized-mode bookkeeping, and, given vertex positions, also tries a
-geometric nested-dissection order (:mod:`torchfmap.ordering`) without pivoting (``W + σM`` is SPD)
-and keeps whichever ordering fills the factors less (``benchmarks/basis.py`` has the timings).
+Shift-invert Lanczos on the symmetrically scaled standard problem ``M^-½ W M^-½ ψ = λ ψ``, with
+one sparse factorisation ``P (W + σM) Pᵀ = L D Lᵀ`` (SuperLU, symmetric minimum-degree order, no
+pivoting: it fills less than COLAMD or a nested dissection, see :func:`_shifted_solver`). Compared
+with ``eigsh(W, k, M, sigma=...)`` this drops the B-inner products and the generalized-mode
+bookkeeping (``benchmarks/basis.py`` has the timings).
 
 The Lanczos iteration is our own (:func:`_lanczos`), without restarts: each vector is
 orthogonalised once against the basis, after the three-term recurrence, and the basis is rotated
@@ -12,15 +12,15 @@ only once at the end. ARPACK's implicit restarts, which spend most of its time r
 and rotating a basis of ``2k + 20`` vectors, needed about 280 solves for ``k = 100`` where this
 needs about 250, and twice the time per step. Single-vector Lanczos can miss copies of exactly
 repeated eigenvalues (symmetric meshes: an icosphere, a surface of revolution), so a result that
-shows repeated eigenvalues is redone with ARPACK on the same factorisation. Block Krylov variants
-(block 2–8) needed 10–50 % more solves and OpenBLAS's two-thread tall-skinny products were slower
-than its matrix–vector ones.
+shows repeated eigenvalues is redone with ARPACK on the same factorisation. Block Lanczos (block
+2–8) needed 10–50 % more solves, and OpenBLAS's tall-skinny products did not make up for it.
 
 The orthogonalisation is memory-bound and grows with the square of the basis size, so with two free
-CPUs the spectrum is cut in two slices solved at the same time, one BLAS thread each: the lower
-one here, the upper one (eigenvalues nearest a shift placed by Weyl's law) in a forked process.
-Each has a bit more than half the pairs. The slices overlap, and they are stitched at a gap of the
-overlap where both are complete.
+CPUs the spectrum is cut in two slices solved at the same time, one BLAS thread each: the lowest
+half here, the rest in a forked process, around a shift inside the spectrum. There the
+factorisation of ``W − τM`` counts the eigenvalues below ``τ`` (Sylvester's law of inertia), so
+every pair of the upper slice has a known index: the slice takes exactly the pairs it must, and
+the two slices are joined by index, checked against each other where they overlap.
 """
 from __future__ import annotations
 
@@ -38,7 +38,6 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .ordering import nested_dissection
 
 __all__ = ["eigsh_smallest", "relative_residuals", "can_fork", "forked", "single_threaded_blas"]
 
@@ -65,7 +64,6 @@ def eigsh_smallest(
     *,
     tol: float = 1e-12,
     sigma: float | None = None,
-    coords: np.ndarray | None = None,
     workers: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` with ``W`` symmetric PSD and ``M`` SPD.
@@ -74,19 +72,16 @@ def eigsh_smallest(
         W: ``[n, n]`` sparse stiffness.
         M: ``[n]`` lumped mass or ``[n, n]`` sparse (FEM) mass.
         k: number of pairs, ``1 ≤ k < n``.
-        tol: ARPACK's relative accuracy of the Ritz values of the shift-inverted operator.
+        tol: relative accuracy of the Ritz values of the shift-inverted operator (ARPACK's test).
         sigma: shift, default ``1e-2 / trace(M)`` (below the first non-zero eigenvalue of any
             connected surface, whatever its units; eigenvalues scale as 1/area).
-        coords: ``[n, 3]`` vertex positions: also try a nested-dissection ordering and keep the
-            sparser factorisation (the result is the same to rounding). ``None``: SuperLU's
-            COLAMD ordering only.
         workers: ``2`` solves two slices of the spectrum at the same time, one in a forked child
             process (lumped mass only); ``1`` never does. ``None`` (default): 2 where that is
             safe and pays (Linux, two or more CPUs available, no other Python thread running, not
             a daemonic pool worker, ``OPENBLAS_NUM_THREADS``/``OMP_NUM_THREADS`` not set to 1,
-            ``k ≥ 40`` and ``n ≥ 2000``). The result is the same to rounding either way; if the slices do
-            not cover the ``k`` smallest eigenvalues (the split is placed by Weyl's law, which
-            assumes a surface without boundary) the single-slice solve runs instead.
+            ``k ≥ 40`` and ``n ≥ 2000``). The result is the same to rounding either way; if the
+            slices cannot be joined with every eigenvalue accounted for, the single-slice solve
+            runs instead.
 
     Returns:
         ``evals`` ``[k]`` ascending (units: 1/area) and ``evecs`` ``[n, k]``, M-orthonormal,
@@ -104,7 +99,7 @@ def eigsh_smallest(
     if sigma is None:
         sigma = 1e-2 / float(Msp.diagonal().sum())
     if not diag_mass:
-        solve = _shifted_solver(W + sigma * Msp, coords, spd=sigma > 0)
+        solve, _ = _shifted_solver(W + sigma * Msp)
         mu, evecs = spla.eigsh(
             W.tocsc(), k, Msp.tocsc(), sigma=-sigma, tol=tol, v0=np.random.default_rng(0).standard_normal(n),
             OPinv=spla.LinearOperator((n, n), matvec=solve, dtype=np.float64),
@@ -112,45 +107,57 @@ def eigsh_smallest(
         order = np.argsort(mu)  # eigsh in shift-invert mode returns the eigenvalues themselves
         return mu[order], _fix_signs(evecs[:, order])
     if _slicing_pays(workers, n, k):
-        sliced = _two_slices(W, M, k, tol, sigma, coords)
+        sliced = _two_slices(W, M, k, tol, sigma)
         if sliced is not None:
             return sliced[0], _fix_signs(sliced[1])
-    evals, evecs = _nearest(W, M, k, -sigma, tol, coords)
+    evals, evecs = _lowest(W, M, k, sigma, tol)
     return evals, _fix_signs(evecs)
 
 
-def _nearest(W: sp.spmatrix, M: np.ndarray, k: int, tau: float, tol: float, coords: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` eigenpairs of ``W φ = λ M φ`` (lumped ``M`` ``[n]``) with ``λ`` nearest ``tau``, ascending.
+def _lowest(W: sp.spmatrix, M: np.ndarray, k: int, sigma: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` (lumped ``M`` ``[n]``), ascending.
 
-    Lanczos on ``M^-½ (W − τM)⁻¹ M^-½``, whose largest-magnitude eigenvalues are ``1 / (λ − τ)``:
+    Lanczos on ``M^-½ (W + σM)⁻¹ M^-½``, whose largest eigenvalues are ``1 / (λ + σ)``:
     :func:`_lanczos` first, ARPACK on the same factorisation where that does not converge or the
     mesh looks symmetric (see :func:`_has_repeated`).
     """
     n = W.shape[0]
-    solve = _shifted_solver(W - tau * sp.diags(M), coords, spd=tau < 0)
-    d = np.sqrt(M)
-
-    def op(x: np.ndarray) -> np.ndarray:
-        return d * solve(d * x)
-
-    # A seeded random start makes runs repeatable. It must not be an eigenvector (the constant
-    # mode would be): Lanczos from an invariant subspace silently loses repeated eigenvalues.
-    v0 = np.random.default_rng(0).standard_normal(n)
-    found = _lanczos(op, n, k, tol, v0)
-    if found is None or _has_repeated(tau + 1.0 / found[0]):
+    op, negative = _scaled_inverse(W + sigma * sp.diags(M), M)
+    if negative:
+        raise ValueError(f"W + {sigma:.3g} M has {negative} negative eigenvalues: W is not positive semi-definite (a negative potential?)")
+    v0 = _start(n)
+    found = _lanczos(op, n, (0, k), tol, v0)
+    if found is None or _has_repeated(1.0 / found[0] - sigma):
         nu, psi = spla.eigsh(
-            spla.LinearOperator((n, n), matvec=op, dtype=np.float64), k, which="LM", ncv=min(n, 2 * k + 20), tol=tol, v0=v0
+            spla.LinearOperator((n, n), matvec=op, dtype=np.float64), k, which="LA", ncv=min(n, 2 * k + 20), tol=tol, v0=v0
         )
     else:
         nu, psi = found
-    evals = tau + 1.0 / nu
+    evals = 1.0 / nu - sigma
     order = np.argsort(evals)
-    return evals[order], psi[:, order] / d[:, None]
+    return evals[order], psi[:, order] / np.sqrt(M)[:, None]
 
 
-def _lanczos(op: Callable[[np.ndarray], np.ndarray], n: int, k: int, tol: float, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The ``k`` largest-magnitude eigenpairs ``(θ [k], y [n, k])`` of the symmetric operator ``op``,
-    or ``None`` if they have not converged within ``3k + 60`` steps.
+def _start(n: int) -> np.ndarray:
+    # A seeded random start makes runs repeatable. It must not be an eigenvector (the constant
+    # mode would be): Lanczos from an invariant subspace silently loses repeated eigenvalues.
+    return np.random.default_rng(0).standard_normal(n)
+
+
+def _scaled_inverse(A: sp.spmatrix, M: np.ndarray) -> tuple[Callable[[np.ndarray], np.ndarray], int | None]:
+    """``(x ↦ M^½ A⁻¹ M^½ x, number of negative eigenvalues of A or None)``: the symmetric operator
+    the Lanczos iteration runs on, for lumped ``M`` ``[n]``."""
+    solve, negative = _shifted_solver(A)
+    d = np.sqrt(M)
+    return (lambda x: d * solve(d * x)), negative
+
+
+def _lanczos(
+    op: Callable[[np.ndarray], np.ndarray], n: int, want: tuple[int, int], tol: float, v0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ``want = (a, b)`` most negative and most positive eigenpairs ``(θ [a + b], y [n, a + b])``
+    of the symmetric operator ``op``, or ``None`` if they have not converged within
+    ``3 (a + b) + 60`` steps.
 
     Lanczos without restarts, with full reorthogonalisation: after the three-term recurrence one
     classical Gram–Schmidt pass against the whole basis, and a second one only where the first
@@ -163,12 +170,13 @@ def _lanczos(op: Callable[[np.ndarray], np.ndarray], n: int, k: int, tol: float,
     Single-vector Lanczos finds copies of an exactly repeated eigenvalue only through rounding
     errors, so it can miss some; callers check with :func:`_has_repeated`.
     """
-    steps = min(n, 3 * k + 60)
+    count = want[0] + want[1]
+    steps = min(n, 3 * count + 60)
     V = np.empty((steps + 1, n))
     alpha, beta = np.zeros(steps), np.zeros(steps)
     V[0] = v0 / np.linalg.norm(v0)
-    check = min(steps, 2 * k)
-    every = max(4, k // 16)
+    check = min(steps, 2 * count)
+    every = max(4, count // 16)
     rng = np.random.default_rng(1)
     for j in range(steps):
         w = op(V[j])
@@ -197,10 +205,13 @@ def _lanczos(op: Callable[[np.ndarray], np.ndarray], n: int, k: int, tol: float,
             beta[j], V[j + 1] = norm, w / norm
         m = j + 1
         if m == check or m == steps:
-            theta, S = sla.eigh_tridiagonal(alpha[:m], beta[: m - 1])
-            top = np.argsort(-np.abs(theta))[:k]
-            if np.all(np.abs(beta[j] * S[-1, top]) <= tol * np.abs(theta[top])):
-                return theta[top], (S[:, top].T @ V[:m]).T
+            if m < count:
+                check = min(steps, count)
+                continue
+            theta, S = sla.eigh_tridiagonal(alpha[:m], beta[: m - 1])  # ascending
+            sel = np.r_[0 : want[0], m - want[1] : m]
+            if np.all(np.abs(beta[j] * S[-1, sel]) <= tol * np.abs(theta[sel])):
+                return theta[sel], (S[:, sel].T @ V[:m]).T
             check = min(steps, m + every)
     return None
 
@@ -273,30 +284,60 @@ def _child_main(send, fn: Callable, args: tuple) -> None:
         send.close()
 
 
-def _slice_plan(k: int, area: float) -> tuple[int, float, int]:
-    """``(k_low, tau, c)``: the lower slice takes the ``k_low`` smallest pairs, the upper one the ``c``
-    nearest ``tau``. Weyl's law ``λ_i ≈ 4π i / area`` places them so that, past their guard pairs,
-    they overlap by about 0.12 k and the upper one reaches 1.1 k (slack for the law's error, about
-    10 % on FAUST)."""
-    k_low = int(np.ceil(0.55 * k))
-    lo, hi = k_low - 0.12 * k, 1.1 * k
-    c = int(np.ceil(hi - lo))
-    c += 2 * _guard(c)
-    return k_low + _guard(k_low), 4.0 * np.pi * 0.5 * (lo + hi) / area, c
+def _slice_plan(k: int, area: float) -> tuple[int, int, float]:
+    """``(k_low, i_low, tau)``: the lower slice gives the ``k_low`` smallest pairs; the upper one,
+    centred at ``tau``, those of index ``i_low`` to ``k − 1``, so that the two overlap by about
+    0.08 k. Weyl's law ``λ_i ≈ 4π i / area`` places ``tau`` halfway; it only shares out the work,
+    since the upper slice counts the eigenvalues below ``tau`` exactly (:func:`_upper_slice`)."""
+    k_low = int(np.ceil(0.5 * k))
+    i_low = max(0, k_low - int(np.ceil(0.08 * k)))
+    return k_low, i_low, 4.0 * np.pi * 0.5 * (i_low + k) / area
 
 
-def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float, coords: np.ndarray | None):
-    """``(evals, evecs)`` from two slices solved at once, or ``None`` if they do not cover ``k``."""
-    k_low, tau, c = _slice_plan(k, float(M.sum()))
-    if c >= W.shape[0] - 1:
+def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float):
+    """``(evals, evecs)`` from two slices solved at once, or ``None`` if they cannot be joined."""
+    k_low, i_low, tau = _slice_plan(k, float(M.sum()))
+    if k_low + k - i_low + 4 * _guard(k) >= W.shape[0]:
         return None
     # Each process gets one BLAS thread: two processes on two cores, no oversubscription.
-    with single_threaded_blas(), forked(_nearest, W, M, c, tau, tol, coords) as upper:
-        low = _nearest(W, M, k_low, -sigma, tol, coords)
+    with single_threaded_blas(), forked(_upper_slice, W, M, k, i_low, tau, tol) as upper:
+        evals, evecs = _lowest(W, M, k_low + _guard(k_low), sigma, tol)
         high = upper()
-    if not isinstance(high, tuple):  # the upper slice failed: one slice instead
+    if not isinstance(high, tuple):  # the upper slice failed or could not count: one slice instead
         return None
-    return _stitch(low, high, tau, k)
+    return _stitch((evals[:k_low], evecs[:, :k_low]), high, k)
+
+
+def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, tol: float):
+    """The eigenpairs of index ``i_low`` to ``k − 1`` (0-based, ascending) from Lanczos at the
+    shift ``tau``: ``(evals, evecs, first)`` with ``evals[i]`` of index ``first + i``, or ``None``.
+
+    The factorisation ``P (W − τM) Pᵀ = L D Lᵀ`` counts the eigenvalues below ``tau``: the negative
+    entries of ``D`` (Sylvester's law of inertia). That fixes how many of the pairs nearest ``tau``
+    are wanted on each side, wherever Weyl's law put ``tau``, and gives every pair its index. Each
+    side's outermost :func:`_guard` pairs are computed but not returned. ``None`` where the
+    factorisation had to pivot (no count), Lanczos did not converge, the pairs hold repeated
+    eigenvalues (see :func:`_has_repeated`) or are not accurate.
+    """
+    op, below = _scaled_inverse(W - tau * sp.diags(M), M)
+    if below is None:
+        return None
+    g = _guard(k - i_low)
+    g_below = g if below > i_low else 0  # none needed below index 0
+    n_below = min(below, max(below - i_low, 0) + g_below)
+    n_above = max(k - below, 0) + g
+    found = _lanczos(op, W.shape[0], (n_below, n_above), tol, _start(W.shape[0]))
+    if found is None:
+        return None
+    evals = tau + 1.0 / found[0]
+    evecs = found[1] / np.sqrt(M)[:, None]
+    # The unpivoted factorisation of an indefinite matrix passed a test solve, but a shift very
+    # close to an eigenvalue can still leave the other pairs inaccurate: check them.
+    if _has_repeated(evals) or relative_residuals(W, M, evals, evecs).max() > 1e-8:
+        return None
+    order = np.argsort(evals)
+    keep = order[g_below : len(order) - g]
+    return evals[keep], evecs[:, keep], below - n_below + g_below
 
 
 def _guard(count: int) -> int:
@@ -306,34 +347,33 @@ def _guard(count: int) -> int:
     return max(2, int(np.ceil(0.05 * count)))
 
 
-def _stitch(low: tuple[np.ndarray, np.ndarray], high: tuple[np.ndarray, np.ndarray], tau: float, k: int):
-    """Join the smallest pairs ``low`` and the pairs ``high`` nearest ``tau``, or ``None`` if they
-    leave a gap, have no clear cut, or give fewer than ``k``.
+def _stitch(low: tuple[np.ndarray, np.ndarray], high: tuple[np.ndarray, np.ndarray, int], k: int):
+    """Join the smallest pairs ``low`` (indices ``0, 1, …``) and the indexed pairs
+    ``high = (evals, evecs, first)`` (indices ``first, first + 1, …``) into the ``k`` smallest, or
+    ``None`` if they do not overlap, do not reach ``k``, disagree, or have no clear cut.
 
-    Without their outermost :func:`_guard` pairs, ``low`` holds every eigenvalue below its largest
-    kept one and ``high`` every one closer to ``tau`` than its farthest kept one. The cut goes in
-    the widest gap between ``high``'s eigenvalues inside that overlap, so that no cluster of
-    (nearly) repeated eigenvalues is split between the slices.
+    In the overlap both must give the same eigenvalue for the same index: that checks the lower
+    slice's count against the upper one's inertia. The cut goes at the widest gap of the overlap,
+    so that no cluster of (nearly) repeated eigenvalues is split between the slices, whose vectors
+    for it would span slightly different subspaces.
     """
     la, xa = low
-    lb, xb = high
-    top = la[len(la) - _guard(len(la)) - 1]  # low is complete below this
-    dist = np.sort(np.abs(lb - tau))
-    radius = dist[len(lb) - _guard(len(lb)) - 1]  # high is complete closer to tau than this
-    bottom = tau - radius
-    if top <= bottom:
+    lb, xb, first = high
+    if first >= len(la) or first + len(lb) < k:
         return None
-    points = np.concatenate([[bottom], lb[(lb > bottom) & (lb < top)], [top]])
-    gaps = np.diff(points)
-    g = int(np.argmax(gaps))
-    if gaps[g] <= 1e-6 * top:  # the whole overlap is one cluster
+    shared = np.arange(first, len(la))
+    if np.any(np.abs(la[shared] - lb[shared - first]) > 1e-8 * np.abs(lb).max()):
         return None
-    cut = 0.5 * (points[g] + points[g + 1])
-    keep_a, keep_b = la < cut, (lb >= cut) & (np.abs(lb - tau) < radius)
-    if keep_a.sum() + keep_b.sum() < k:
+    # a cut c takes indices < c from low and ≥ c from high; its gap λ_c − λ_(c−1) is read in high
+    cuts = np.arange(first + 1, len(la) + 1)
+    if len(cuts) == 0:
         return None
-    evals = np.concatenate([la[keep_a], lb[keep_b]])[:k]
-    evecs = np.concatenate([xa[:, keep_a], xb[:, keep_b]], axis=1)[:, :k]
+    gaps = lb[cuts - first] - lb[cuts - 1 - first]
+    if gaps.max() <= 1e-6 * np.abs(lb).max():  # the whole overlap is one cluster
+        return None
+    c = int(cuts[np.argmax(gaps)])
+    evals = np.concatenate([la[:c], lb[c - first : k - first]])
+    evecs = np.concatenate([xa[:, :c], xb[:, c - first : k - first]], axis=1)
     return evals, evecs
 
 
@@ -369,40 +409,31 @@ def single_threaded_blas() -> Iterator[None]:
             set_(n)
 
 
-def _shifted_solver(A: sp.spmatrix, coords: np.ndarray | None, spd: bool):
-    """``x ↦ A⁻¹ x`` for vectors ``[n]``, by one sparse LU factorisation of ``A``.
+def _shifted_solver(A: sp.spmatrix) -> tuple[Callable[[np.ndarray], np.ndarray], int | None]:
+    """``(x ↦ A⁻¹ x for x [n] or [n, r], number of negative eigenvalues of A or None)``, by one
+    sparse factorisation of the symmetric ``A``.
 
-    With ``coords``, both SuperLU's COLAMD ordering and a geometric nested dissection are
-    factorised and the sparser factors are kept: the solves, repeated a few hundred times, cost in
-    proportion to the fill, and neither ordering wins everywhere. Nested dissection halves the fill
-    on the generated surfaces (5.8M against 10.2M non-zeros at 50k vertices); COLAMD does better on
-    FAUST's human scans (1.27M against 1.64M at 20k), whose limbs make median-plane cuts long.
+    The factorisation is ``P A Pᵀ = L D Lᵀ``: SuperLU without pivoting (diagonal pivots only), in
+    the minimum-degree order of ``A + Aᵀ``. It fills less than SuperLU's default COLAMD order or a
+    geometric nested dissection on every mesh measured (human scans and tori of 5k to 50k
+    vertices: 0.16M against 0.21M and 0.31M non-zeros on FAUST, 4.4M against 10.2M and 5.8M on
+    a 50k-vertex torus), and the solves, repeated a few hundred times, cost in proportion to the
+    fill. ``D``'s signs give the inertia. For an indefinite ``A`` an unpivoted factorisation can be
+    inaccurate; a test solve checks it, and a pivoted COLAMD factorisation (no inertia) replaces it
+    where it fails.
     """
-    colamd = spla.splu(sp.csc_matrix(A))
-    if coords is None:
-        return colamd.solve
-    perm = nested_dissection(A, coords)
-    Ap = sp.csr_matrix(A)[perm][:, perm].tocsc()
-    lu = None
-    if spd:  # an SPD matrix needs no pivoting, and without it SuperLU keeps the symmetric ordering
-        try:
-            lu = spla.splu(Ap, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        except RuntimeError:  # an exactly zero pivot: not SPD after all
-            lu = None
-        if lu is not None and not np.all(lu.U.diagonal() > 0):  # not SPD (e.g. a negative potential)
-            lu = None
-    if lu is None:
-        lu = spla.splu(Ap, permc_spec="NATURAL")
-    if lu.L.nnz + lu.U.nnz >= colamd.L.nnz + colamd.U.nnz:
-        return colamd.solve
-    del colamd
-
-    def solve(b: np.ndarray) -> np.ndarray:
-        x = np.empty_like(b)
-        x[perm] = lu.solve(b[perm])
-        return x
-
-    return solve
+    A = sp.csc_matrix(A)
+    try:
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    except RuntimeError:  # an exactly zero pivot
+        lu = None
+    if lu is not None and np.array_equal(lu.perm_r, lu.perm_c):
+        b = np.random.default_rng(2).standard_normal(A.shape[0])
+        x = lu.solve(b)
+        scale = abs(A).sum(axis=0).max() * np.abs(x).sum() + np.abs(b).sum()  # backward error, 1-norms
+        if np.all(np.isfinite(x)) and np.abs(A @ x - b).sum() <= 1e-10 * scale:
+            return lu.solve, int(np.count_nonzero(lu.U.diagonal() < 0))
+    return spla.splu(A).solve, None
 
 
 def _fix_signs(evecs: np.ndarray) -> np.ndarray:

@@ -87,9 +87,9 @@ def _solve(shape: Shape, k: int, laplacian: str, mass: str, potential: np.ndarra
         # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.
         Mdiag = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
         W = (W + sp.diags(Mdiag * potential)).tocsr()
-    # A potential lifts the spectrum off Weyl's law, which places the spectrum slices: one slice.
+    # A potential lifts the spectrum off Weyl's law, which shares the work between spectrum slices: one slice.
     workers = 1 if potential is not None else workers
-    evals, evecs = eigsh_smallest(W, M, k, coords=np.asarray(shape.verts), workers=workers)
+    evals, evecs = eigsh_smallest(W, M, k, workers=workers)
     lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
     return evals, evecs, lumped
 
@@ -187,6 +187,11 @@ def _basis_key(shape: Shape, laplacian: str, mass: str, potential: np.ndarray | 
         potential = np.asarray(potential, dtype=np.float64)
         if potential.shape != (shape.n_verts,):
             raise ValueError(f"potential must have shape [{shape.n_verts}], got {list(potential.shape)}")
+        if not np.all(np.isfinite(potential)):
+            raise ValueError(f"potential for {shape._label()} has {int(np.sum(~np.isfinite(potential)))} non-finite values")
+        if potential.min() < 0:
+            # W + M diag(v) would not be positive semi-definite: the solver's shift assumes it is.
+            raise ValueError(f"potential for {shape._label()} must be non-negative, its minimum is {potential.min():.4g}")
         params["potential"] = __import__("hashlib").sha256(potential.tobytes()).hexdigest()
     return cache_key("basis", shape.verts, shape.faces, params)
 
