@@ -3,9 +3,8 @@
 
 For each mesh, in the same run, times
 
-* ``torchfmap.eigensolver.eigsh_smallest(W, mass, k, coords=verts)``, what ``compute_basis`` runs
-  (two spectrum slices at once where two CPUs are free, each factorised in the sparser of COLAMD
-  and nested-dissection order),
+* ``torchfmap.eigensolver.eigsh_smallest(W, mass, k)``, what ``compute_basis`` runs (two spectrum
+  slices at once where two CPUs are free, joined by inertia),
 * the same with ``workers=1`` (one slice, one process), and
 * ``scipy.sparse.linalg.eigsh(W, k, sp.diags(mass), sigma=-0.01)``
 

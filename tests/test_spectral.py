@@ -480,3 +480,17 @@ def test_bad_potential_is_refused(make_bumpy_sphere):
             compute_basis(s, 10, potential=bad, cache=False)
     b = compute_basis(s, 10, potential=np.linspace(0, 50, s.n_verts), cache=False)
     assert b.evals[0] > 0  # a positive potential lifts the constant mode
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_two_components_have_two_zero_eigenvalues(make_bumpy_sphere, workers):
+    """Each connected component has its own constant mode: a repeated eigenvalue 0, which
+    single-vector Lanczos alone would find once."""
+    a, b = make_bumpy_sphere(seed=0), make_bumpy_sphere(seed=1)
+    s = Shape(np.concatenate([a.verts, b.verts + 5.0]), np.concatenate([a.faces, b.faces + a.n_verts]), name="two spheres")
+    W, M = laplacian_and_mass(s)
+    ev, phi = eigsh_smallest(W, M, 60, workers=workers)
+    ref = sla.eigh(W.toarray(), np.diag(M), subset_by_index=[0, 59], eigvals_only=True)
+    assert np.all(np.abs(ev[:2]) < 1e-8 * ev[2]) and ev[2] > 0.5
+    np.testing.assert_allclose(ev[2:], ref[2:], rtol=1e-9)
+    assert relative_residuals(W, M, ev, phi).max() < 1e-8
