@@ -286,7 +286,7 @@ def test_two_slices_match_one_slice(make_bumpy_sphere, monkeypatch):
     real_lowest = es._lowest
     monkeypatch.setattr(es, "_lowest", lambda W, M, k, *a: calls.append(k) or real_lowest(W, M, k, *a))
     ev2, phi2 = eigsh_smallest(W, M, 60, workers=2)
-    assert calls == [32]  # the lower slice's 30 pairs and 2 guard pairs, and no single-slice retry
+    assert calls == [35]  # the lower slice's 33 pairs and 2 guard pairs, and no single-slice retry
     np.testing.assert_allclose(ev2[1:], ev1[1:], rtol=1e-10)
     assert relative_residuals(W, M, ev2, phi2).max() < 1e-8
     assert np.abs(phi2.T @ (M[:, None] * phi2) - np.eye(60)).max() < 1e-10

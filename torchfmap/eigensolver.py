@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import mmap
 import multiprocessing as mp
 import os
 import signal
@@ -289,7 +290,7 @@ def _slice_plan(k: int, area: float) -> tuple[int, int, float]:
     centred at ``tau``, those of index ``i_low`` to ``k − 1``, so that the two overlap by about
     0.08 k. Weyl's law ``λ_i ≈ 4π i / area`` places ``tau`` halfway; it only shares out the work,
     since the upper slice counts the eigenvalues below ``tau`` exactly (:func:`_upper_slice`)."""
-    k_low = int(np.ceil(0.5 * k))
+    k_low = int(np.ceil(0.55 * k))
     i_low = max(0, k_low - int(np.ceil(0.08 * k)))
     return k_low, i_low, 4.0 * np.pi * 0.5 * (i_low + k) / area
 
@@ -299,13 +300,29 @@ def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float)
     k_low, i_low, tau = _slice_plan(k, float(M.sum()))
     if k_low + k - i_low + 4 * _guard(k) >= W.shape[0]:
         return None
+    # The upper slice's vectors come back through memory shared with the child (an anonymous
+    # mmap is shared across fork), not pickled through the pipe: 10 MB at 20k vertices.
+    n, cap = W.shape[0], k - i_low + 2 * _guard(k - i_low)
+    shared = np.frombuffer(mmap.mmap(-1, 8 * n * cap), dtype=np.float64).reshape(cap, n)
     # Each process gets one BLAS thread: two processes on two cores, no oversubscription.
-    with single_threaded_blas(), forked(_upper_slice, W, M, k, i_low, tau, tol) as upper:
+    with single_threaded_blas(), forked(_upper_slice_into, shared, W, M, k, i_low, tau, tol) as upper:
         evals, evecs = _lowest(W, M, k_low + _guard(k_low), sigma, tol)
         high = upper()
     if not isinstance(high, tuple):  # the upper slice failed or could not count: one slice instead
         return None
+    if high[1] is None:
+        high = (high[0], shared[: len(high[0])].T, high[2])
     return _stitch((evals[:k_low], evecs[:, :k_low]), high, k)
+
+
+def _upper_slice_into(out: np.ndarray, *args):
+    """:func:`_upper_slice`, with the vectors written to the rows of ``out`` ``[cap, n]`` (and
+    ``None`` in their place) where they fit."""
+    high = _upper_slice(*args)
+    if high is None or len(high[0]) > len(out):
+        return high
+    out[: len(high[0])] = high[1].T
+    return high[0], None, high[2]
 
 
 def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, tol: float):
@@ -331,11 +348,12 @@ def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, 
         return None
     evals = tau + 1.0 / found[0]
     evecs = found[1] / np.sqrt(M)[:, None]
-    # The unpivoted factorisation of an indefinite matrix passed a test solve, but a shift very
-    # close to an eigenvalue can still leave the other pairs inaccurate: check them.
-    if _has_repeated(evals) or relative_residuals(W, M, evals, evecs).max() > 1e-8:
-        return None
     order = np.argsort(evals)
+    # A shift very close to an eigenvalue leaves the pairs farthest from it inaccurate (their
+    # share of each Lanczos vector drowns in rounding): check the two at each end.
+    ends = np.r_[order[:2], order[-2:]]
+    if _has_repeated(evals) or relative_residuals(W, M, evals[ends], evecs[:, ends]).max() > 1e-8:
+        return None
     keep = order[g_below : len(order) - g]
     return evals[keep], evecs[:, keep], below - n_below + g_below
 
