@@ -494,3 +494,19 @@ def test_two_components_have_two_zero_eigenvalues(make_bumpy_sphere, workers):
     assert np.all(np.abs(ev[:2]) < 1e-8 * ev[2]) and ev[2] > 0.5
     np.testing.assert_allclose(ev[2:], ref[2:], rtol=1e-9)
     assert relative_residuals(W, M, ev, phi).max() < 1e-8
+
+
+def test_upper_slice_vectors_go_to_shared_rows_where_they_fit(make_bumpy_sphere):
+    from torchfmap.eigensolver import _upper_slice, _upper_slice_into
+
+    s = make_bumpy_sphere()
+    W, M = laplacian_and_mass(s)
+    args = (W, M, 70, 40, 60.0, 1e-12)
+    ev, X, first = _upper_slice(*args)
+    out = np.zeros((len(ev) + 3, s.n_verts))
+    ev2, none, first2 = _upper_slice_into(out, *args)
+    assert none is None and first2 == first
+    np.testing.assert_array_equal(out[: len(ev)].T, X)
+    small = np.zeros((len(ev) - 1, s.n_verts))
+    np.testing.assert_array_equal(_upper_slice_into(small, *args)[1], X)  # too many rows: returned as usual
+    assert not small.any()
