@@ -80,9 +80,9 @@ def eigsh_smallest(
             process (lumped mass only); ``1`` never does. ``None`` (default): 2 where that is
             safe and pays (Linux, two or more CPUs available, no other Python thread running, not
             a daemonic pool worker, ``OPENBLAS_NUM_THREADS``/``OMP_NUM_THREADS`` not set to 1,
-            ``k ≥ 40`` and ``n ≥ 2000``). The result is the same to rounding either way; if the
-            slices cannot be joined with every eigenvalue accounted for, the single-slice solve
-            runs instead.
+            ``n ≥ 2000`` and ``k ≥ 60``, or ``k ≥ 40`` from ``n = 4000``). The result is the same
+            to rounding either way; if the slices cannot be joined with every eigenvalue accounted
+            for, the single-slice solve runs instead.
 
     Returns:
         ``evals`` ``[k]`` ascending (units: 1/area) and ``evecs`` ``[n, k]``, M-orthonormal,
@@ -240,7 +240,8 @@ def _slicing_pays(workers: int | None, n: int, k: int) -> bool:
         if workers not in (1, 2):
             raise ValueError(f"workers must be None, 1 or 2, got {workers}")
         return workers == 2 and "fork" in mp.get_all_start_methods()
-    return k >= 40 and n >= 2000 and can_fork()
+    # measured: slicing loses below these (a second factorisation and a fork for few pairs)
+    return n >= 2000 and (k >= 60 or (k >= 40 and n >= 4000)) and can_fork()
 
 
 @contextlib.contextmanager
