@@ -360,9 +360,10 @@ def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, 
 
 
 def _guard(count: int) -> int:
-    """How many of a slice's outermost pairs are not trusted. ARPACK can return a wrong member of a
-    cluster of (nearly) repeated eigenvalues that the wanted count cuts through (seen on an
-    icosphere: a copy of a 5-fold eigenvalue replaced by the next one), only ever among the last few."""
+    """How many of a slice's outermost pairs are not trusted. Lanczos, like ARPACK, can return a
+    wrong member of a cluster of (nearly) repeated eigenvalues that the wanted count cuts through
+    (seen with ARPACK on an icosphere: a copy of a 5-fold eigenvalue replaced by the next one),
+    and a late-converging eigenvalue displaces the outermost ones first."""
     return max(2, int(np.ceil(0.05 * count)))
 
 
@@ -380,8 +381,8 @@ def _stitch(low: tuple[np.ndarray, np.ndarray], high: tuple[np.ndarray, np.ndarr
     lb, xb, first = high
     if first >= len(la) or first + len(lb) < k:
         return None
-    shared = np.arange(first, len(la))
-    if np.any(np.abs(la[shared] - lb[shared - first]) > 1e-8 * np.abs(lb).max()):
+    both = np.arange(first, len(la))
+    if np.any(np.abs(la[both] - lb[both - first]) > 1e-8 * np.abs(lb).max()):
         return None
     # a cut c takes indices < c from low and ≥ c from high; its gap λ_c − λ_(c−1) is read in high
     cuts = np.arange(first + 1, len(la) + 1)
