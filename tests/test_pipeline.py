@@ -44,6 +44,26 @@ def test_knn_matches_brute_force():
     assert torch.equal(i3[:, 0], ref.argmin(1)) and i3.shape == (500, 3)
 
 
+def test_knn_float32_search_is_exact_at_near_ties():
+    """The default float32 search certifies each nearest neighbour or searches again in float64:
+    references closer together than float32 can tell apart are still ranked exactly."""
+    g = torch.Generator().manual_seed(1)
+    r = torch.randn(1500, 80, generator=g, dtype=torch.float64)
+    r[100] = r[7]  # an exact duplicate
+    r[200] = r[9] + 1e-9 * torch.randn(80, generator=g, dtype=torch.float64)  # a float32-level twin
+    q = torch.randn(400, 80, generator=g, dtype=torch.float64)
+    q[:50] = r[9] + 1e-6 * torch.randn(50, 80, generator=g, dtype=torch.float64)  # nearest: r[9] or r[200]
+    q[50:100] = r[7] + 1e-6 * torch.randn(50, 80, generator=g, dtype=torch.float64)
+    r[300:312] = r[11] + 1e-9 * torch.randn(12, 80, generator=g, dtype=torch.float64)  # more twins than candidates
+    q[100:110] = r[11] + 1e-6 * torch.randn(10, 80, generator=g, dtype=torch.float64)
+    d, i = knn(q, r, chunk=150)
+    exact = torch.cat([((b[:, None, :] - r[None]) ** 2).sum(-1) for b in q.split(50)])  # brute force, no cancellation
+    best = exact.min(1).values
+    assert torch.equal(exact[torch.arange(len(q)), i], best)  # a nearest one (r[7] and r[100] tie exactly)
+    assert torch.allclose(d, best.sqrt(), rtol=1e-12, atol=0)
+    assert set(i[:50].tolist()) <= {9, 200} and len(set(i[:50].tolist())) == 2  # both twins win somewhere
+
+
 def test_permutation_and_rotation_recovered_exactly(body):
     moved, inv = _permuted_rotated(body)
     res = match_shapes(body, moved, k_init=20, k_final=60, cache=False)
@@ -158,3 +178,36 @@ def test_orthogonality_error_ranks_maps(make_bumpy_sphere):
     assert best == 2 and scores[0] > scores[1] > scores[2]
     with pytest.raises(ValueError, match="no candidate"):
         select_pointmap([], b.evecs, b.evecs, b.mass)
+
+
+def test_descriptor_commutativity_operators_are_the_multiplication_matrices(body):
+    from torchfmap.fmap import descriptor_commutativity_operators
+
+    b = tfm.compute_basis(body, 15, cache=False)
+    f = torch.stack([torch.full((body.n_verts,), 2.5, dtype=torch.float64), b.evecs[:, 3] ** 2], 1)
+    ops = descriptor_commutativity_operators(f, b.evecs, b.mass)
+    assert ops.shape == (2, 15, 15)
+    torch.testing.assert_close(ops[0], 2.5 * torch.eye(15, dtype=torch.float64), atol=1e-10, rtol=0)  # M-orthonormal basis
+    dense = b.evecs.T @ torch.diag(b.mass * f[:, 1]) @ b.evecs
+    torch.testing.assert_close(ops[1], dense, atol=1e-12, rtol=0)
+
+
+def test_orientation_operators_flip_with_the_winding_and_vanish_along_their_descriptor(body):
+    from torchfmap.fmap import orientation_operators
+
+    b = tfm.compute_basis(body, 20, cache=False)
+    f = b.evecs[:, [2, 5]]  # descriptors that are basis functions
+    ops = orientation_operators(body.verts, body.faces, f, b.evecs)
+    scale = ops.abs().max()
+    assert scale > 1e-3
+    # ⟨n × ∇f, ∇f⟩ = 0 on every face: applied to f's own coefficients the operator gives zero
+    assert ops[0][:, 2].abs().max() < 1e-10 * scale and ops[1][:, 5].abs().max() < 1e-10 * scale
+    torch.testing.assert_close(orientation_operators(body.verts, body.faces, f, b.evecs, reverse=True), -ops)
+    # the faces wound the other way: the opposite orientation of the same surface
+    flipped = np.ascontiguousarray(body.faces[:, ::-1])
+    torch.testing.assert_close(orientation_operators(body.verts, flipped, f, b.evecs), -ops, atol=1e-9 * float(scale), rtol=0)
+    # a mirror image keeps the winding: n × ∇f is mirrored with ∇g, and their product stays
+    mirrored = body.verts * np.array([-1.0, 1.0, 1.0])
+    torch.testing.assert_close(orientation_operators(mirrored, body.faces, f, b.evecs), ops, atol=1e-9 * float(scale), rtol=0)
+    rotated = body.verts @ _rotation(3).T + 2.0
+    torch.testing.assert_close(orientation_operators(rotated, body.faces, f, b.evecs), ops, atol=1e-9 * float(scale), rtol=0)
