@@ -17,11 +17,9 @@ def knn(
     Args:
         query: ``[q, d]``; ref: ``[r, d]``; k: neighbours per query; chunk: queries per block
             (memory ``chunk × r``).
-        dtype: precision of the candidate search (default float32, about twice as fast as
-            float64). For ``k = 1`` each minimum is certified against a bound on the rounding, and
-            near ties are re-ranked exactly; for ``k > 1`` the best ``k + 4`` candidates are
-            re-ranked in the inputs' precision. Either way the results are exact up to ties.
-            ``None`` searches in the inputs' precision directly.
+        dtype: precision of the candidate search (default float32, twice as fast as float64);
+            the best ``k + 4`` candidates are then re-ranked in the inputs' precision, so results
+            are exact up to ties. ``None`` searches in the inputs' precision directly.
 
     Returns:
         ``dist`` ``[q, k]`` (Euclidean) and ``idx`` ``[q, k]`` (int64 rows of ``ref``). With ``k=1``
@@ -31,8 +29,6 @@ def knn(
         raise ValueError(f"query has dimension {query.shape[-1]} but reference has {ref.shape[-1]}")
     search_q, search_r = (query, ref) if dtype is None else (query.to(dtype), ref.to(dtype))
     rerank = dtype is not None and dtype != query.dtype
-    if rerank and k == 1:
-        return _nearest_certified(query, ref, search_q, search_r, chunk)
     n_cand = min(k + 4, ref.shape[0]) if rerank else k
     ref_sq = (search_r * search_r).sum(-1)
     dists, idxs = [], []
@@ -56,57 +52,6 @@ def knn(
         idxs.append(idx)
     dist, idx = torch.cat(dists), torch.cat(idxs)
     return (dist[:, 0], idx[:, 0]) if k == 1 else (dist, idx)
-
-
-def _nearest_certified(
-    query: torch.Tensor, ref: torch.Tensor, search_q: torch.Tensor, search_r: torch.Tensor, chunk: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The exact nearest neighbour from a low-precision search, without a top-k.
-
-    Each low-precision squared distance ``|r|² − 2 q·r`` is within ``E`` of the exact one, with
-    ``E`` a bound on the rounding of the inputs and of the ``d``-term dot product (``(d + 4) u``
-    relative, ``u`` the unit roundoff, doubled for safety). So only references whose computed value
-    is within ``2E`` of a row's minimum can be nearer than the minimum's reference. Rows where
-    that is the minimum alone (the runner-up is farther) are certified; the rare others (near ties)
-    are searched again in the inputs' precision. Two ``min`` passes cost less than ranking
-    ``k + 4`` candidates with ``topk``.
-    """
-    u = torch.finfo(search_q.dtype).eps
-    d = query.shape[-1]
-    r_norm = search_r.norm(dim=-1)
-    ref_sq = r_norm * r_norm
-    r_max = r_norm.max()
-    slack = 4.0 * (d + 4) * u * (search_q.norm(dim=-1) + r_max) * r_max * 2.0  # 2E per row
-    dists, idxs = [], []
-    for s in range(0, query.shape[0], chunk):
-        q = search_q[s : s + chunk]
-        d2 = torch.addmm(ref_sq[None, :], q, search_r.T, beta=1.0, alpha=-2.0)
-        low, idx = d2.min(-1, keepdim=True)
-        d2.scatter_(1, idx, float("inf"))  # the runner-up: a second min() is cheaper than a top-2
-        second = d2.min(-1).values
-        idx = idx[:, 0]
-        bound = low[:, 0] + slack[s : s + chunk]
-        ties = torch.nonzero(second <= bound).squeeze(1)
-        if len(ties):
-            idx[ties] = _rerank(query[s + ties], ref, d2[ties], idx[ties], bound[ties])
-        val = ((query[s : s + chunk] - ref[idx]) ** 2).sum(-1)
-        dists.append(val.clamp_min(0).sqrt())
-        idxs.append(idx)
-    return torch.cat(dists), torch.cat(idxs)
-
-
-def _rerank(query: torch.Tensor, ref: torch.Tensor, d2: torch.Tensor, best: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
-    """Exact nearest neighbours ``[t]`` of the near-tie rows ``query`` ``[t, d]``, from their
-    low-precision values ``d2`` ``[t, r]`` (minimum ``best`` already masked out) and the bound
-    below which a reference may be the nearest. Distances are taken as differences, which do not
-    cancel the way ``|r|² − 2 q·r`` does."""
-    n_c = min(8, d2.shape[1])
-    vals, cand = torch.topk(d2, n_c, dim=-1, largest=False)
-    cand = torch.cat([best[:, None], cand], 1)
-    out = cand[torch.arange(len(cand)), ((query[:, None, :] - ref[cand]) ** 2).sum(-1).argmin(-1)]
-    for row in torch.nonzero(vals[:, -1] <= bound).squeeze(1).tolist():  # more twins than candidates
-        out[row] = ((query[row] - ref) ** 2).sum(-1).argmin()
-    return out
 
 
 def _check(C: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor) -> None:
