@@ -22,6 +22,7 @@ Usage::
 
     python benchmarks/basis.py                      # 5k, 20k, 50k tori + FAUST_r if present, k = 100
     python benchmarks/basis.py --sizes 5000 --k 50 --faust ""
+    python benchmarks/basis.py --all-faust          # all 100 FAUST_r meshes once: mean times, worst residual
 """
 from __future__ import annotations
 
@@ -109,6 +110,27 @@ def bench(shape: Shape, k: int, repeat: int) -> dict:
     }
 
 
+def all_faust(faust: Path, k: int, scipy_every: int) -> None:
+    """Every FAUST_r mesh: torchfmap's time on each, scipy's on every ``scipy_every``-th, worst residual."""
+    files = sorted((faust / "off").glob("*.off"))
+    t_ours, t_scipy, worst_res, worst_dlam = [], [], 0.0, 0.0
+    for i, path in enumerate(files):
+        W, mass = laplacian_and_mass(load_shape(path))
+        t0 = time.perf_counter()
+        ev, phi = eigsh_smallest(W, mass, k)
+        t_ours.append(time.perf_counter() - t0)
+        worst_res = max(worst_res, float(relative_residuals(W, mass, ev, phi).max()))
+        if i % scipy_every == 0:
+            t0 = time.perf_counter()
+            ev_s = np.sort(spla.eigsh(W, k, sp.diags(mass), sigma=-0.01)[0])
+            t_scipy.append(time.perf_counter() - t0)
+            worst_dlam = max(worst_dlam, float((np.abs(ev[1:] - ev_s[1:]) / ev_s[1:]).max()))
+    print(
+        f"{len(files)} FAUST_r meshes, k = {k}: torchfmap {np.mean(t_ours):.3f} s a mesh, scipy {np.mean(t_scipy):.3f} s "
+        f"(every {scipy_every}th mesh), worst relative residual {worst_res:.1e}, worst relative Δλ {worst_dlam:.1e}"
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="*", default=[5000, 20000, 50000], help="vertex counts of the generated meshes")
@@ -119,7 +141,13 @@ def main(argv: list[str] | None = None) -> None:
         help="FAUST_r folder (default ../shared/data/FAUST_r next to the repository, if present; '' to skip)",
     )
     ap.add_argument("--repeat", type=int, default=1, help="runs per mesh; the fastest is reported")
+    ap.add_argument("--all-faust", action="store_true", help="instead: every FAUST_r mesh once (scipy on every 5th)")
     args = ap.parse_args(argv)
+    if args.all_faust:
+        if not args.faust:
+            ap.error("--all-faust needs the FAUST_r folder (--faust)")
+        all_faust(Path(args.faust), args.k, 5)
+        return
 
     meshes = [bumpy_torus(n, seed=i) for i, n in enumerate(args.sizes)]
     if args.faust:
