@@ -284,7 +284,7 @@ def test_two_slices_match_one_slice(make_bumpy_sphere, monkeypatch):
     ev1, phi1 = eigsh_smallest(W, M, 60, workers=1)
     calls = []
     real_lowest = es._lowest
-    monkeypatch.setattr(es, "_lowest", lambda W, M, k, *a: calls.append(k) or real_lowest(W, M, k, *a))
+    monkeypatch.setattr(es, "_lowest", lambda W, M, k, *a, **kw: calls.append(k) or real_lowest(W, M, k, *a, **kw))
     ev2, phi2 = eigsh_smallest(W, M, 60, workers=2)
     assert calls == [35]  # the lower slice's 33 pairs and 2 guard pairs, and no single-slice retry
     np.testing.assert_allclose(ev2[1:], ev1[1:], rtol=1e-10)
@@ -302,7 +302,7 @@ def test_slices_that_do_not_overlap_fall_back(make_bumpy_sphere, monkeypatch):
     ref, _ = eigsh_smallest(W, M, 50, workers=1)
     calls = []
     real_lowest = es._lowest
-    monkeypatch.setattr(es, "_lowest", lambda W, M, k, *a: calls.append(k) or real_lowest(W, M, k, *a))
+    monkeypatch.setattr(es, "_lowest", lambda W, M, k, *a, **kw: calls.append(k) or real_lowest(W, M, k, *a, **kw))
     # the upper slice starts at index 35, far above the lower slice's 20 pairs: a gap
     monkeypatch.setattr(es, "_slice_plan", lambda k, area: (20, 35, 0.5 * (ref[35] + ref[49])))
     ev, phi = eigsh_smallest(W, M, 50, workers=2)
@@ -459,6 +459,15 @@ def test_symmetric_mesh_falls_back_to_arpack_and_asymmetric_one_does_not(make_ic
     ev, _ = eigsh_smallest(W, M, 50, workers=1)
     assert arpack == [50]
     assert es._has_repeated(ev) and not es._has_repeated(ref)
+    # with slices: the lower slice goes to ARPACK, the upper one refuses, and the single slice
+    # that follows goes straight to ARPACK instead of running Lanczos again
+    lanczos_here = []
+    real_lanczos = es._lanczos
+    monkeypatch.setattr(es, "_lanczos", lambda op, n, want, *a: lanczos_here.append(want) or real_lanczos(op, n, want, *a))
+    arpack.clear()
+    ev2, _ = eigsh_smallest(W, M, 50, workers=2)
+    assert lanczos_here == [(0, 30)] and arpack == [30, 50]  # the child's calls are not seen here
+    np.testing.assert_allclose(ev2[1:], ev[1:], rtol=1e-9)
 
 
 def test_unconverged_lanczos_falls_back_to_arpack(make_bumpy_sphere, monkeypatch):

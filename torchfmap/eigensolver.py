@@ -108,26 +108,25 @@ def eigsh_smallest(
         order = np.argsort(mu)  # eigsh in shift-invert mode returns the eigenvalues themselves
         return mu[order], _fix_signs(evecs[:, order])
     if _slicing_pays(workers, n, k):
-        sliced = _two_slices(W, M, k, tol, sigma)
-        if sliced is not None:
-            return sliced[0], _fix_signs(sliced[1])
-    evals, evecs = _lowest(W, M, k, sigma, tol)
+        evals, evecs = _two_slices(W, M, k, tol, sigma)
+    else:
+        evals, evecs = _lowest(W, M, k, sigma, tol)
     return evals, _fix_signs(evecs)
 
 
-def _lowest(W: sp.spmatrix, M: np.ndarray, k: int, sigma: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
+def _lowest(W: sp.spmatrix, M: np.ndarray, k: int, sigma: float, tol: float, lanczos: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` (lumped ``M`` ``[n]``), ascending.
 
     Lanczos on ``M^-½ (W + σM)⁻¹ M^-½``, whose largest eigenvalues are ``1 / (λ + σ)``:
-    :func:`_lanczos` first, ARPACK on the same factorisation where that does not converge or the
-    mesh looks symmetric (see :func:`_has_repeated`).
+    :func:`_lanczos` first (unless ``lanczos=False``), ARPACK on the same factorisation where that
+    does not converge or the mesh looks symmetric (see :func:`_has_repeated`).
     """
     n = W.shape[0]
     op, negative = _scaled_inverse(W + sigma * sp.diags(M), M)
     if negative:
         raise ValueError(f"W + {sigma:.3g} M has {negative} negative eigenvalues: W is not positive semi-definite (a negative potential?)")
     v0 = _start(n)
-    found = _lanczos(op, n, (0, k), tol, v0)
+    found = _lanczos(op, n, (0, k), tol, v0) if lanczos else None
     if found is None or _has_repeated(1.0 / found[0] - sigma):
         nu, psi = spla.eigsh(
             spla.LinearOperator((n, n), matvec=op, dtype=np.float64), k, which="LA", ncv=min(n, 2 * k + 20), tol=tol, v0=v0
@@ -296,11 +295,11 @@ def _slice_plan(k: int, area: float) -> tuple[int, int, float]:
     return k_low, i_low, 4.0 * np.pi * 0.5 * (i_low + k) / area
 
 
-def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float):
-    """``(evals, evecs)`` from two slices solved at once, or ``None`` if they cannot be joined."""
+def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(evals, evecs)`` from two slices solved at once, or from one slice if they cannot be joined."""
     k_low, i_low, tau = _slice_plan(k, float(M.sum()))
     if k_low + k - i_low + 4 * _guard(k) >= W.shape[0]:
-        return None
+        return _lowest(W, M, k, sigma, tol)
     # The upper slice's vectors come back through memory shared with the child (an anonymous
     # mmap is shared across fork), not pickled through the pipe: 10 MB at 20k vertices.
     n, cap = W.shape[0], k - i_low + 2 * _guard(k - i_low)
@@ -309,11 +308,15 @@ def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float)
     with single_threaded_blas(), forked(_upper_slice_into, shared, W, M, k, i_low, tau, tol) as upper:
         evals, evecs = _lowest(W, M, k_low + _guard(k_low), sigma, tol)
         high = upper()
-    if not isinstance(high, tuple):  # the upper slice failed or could not count: one slice instead
-        return None
-    if high[1] is None:
-        high = (high[0], shared[: len(high[0])].T, high[2])
-    return _stitch((evals[:k_low], evecs[:, :k_low]), high, k)
+    if isinstance(high, tuple):
+        if high[1] is None:
+            high = (high[0], shared[: len(high[0])].T, high[2])
+        joined = _stitch((evals[:k_low], evecs[:, :k_low]), high, k)
+        if joined is not None:
+            return joined
+    # One slice instead. Repeated eigenvalues in the lower slice mean a symmetric mesh, where
+    # Lanczos would only be redone by ARPACK: straight to ARPACK then.
+    return _lowest(W, M, k, sigma, tol, lanczos=not _has_repeated(evals))
 
 
 def _upper_slice_into(out: np.ndarray, *args):
