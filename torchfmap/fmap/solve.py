@@ -300,7 +300,7 @@ def solve_fmap(
 def descriptor_commutativity_operators(descr: torch.Tensor, evecs: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
     """Multiplicative operators ``Φᵀ M diag(f) Φ`` ``[d, k, k]`` for descriptors ``descr`` ``[n, d]``."""
     n, k = evecs.shape
-    # One [d·k, n] × [n, k] product: 4.5× faster than the equivalent einsum at 5k × 20 × 20.
+    # One [d·k, n] × [n, k] product: 3.2 ms against the equivalent einsum's 7.7 ms at 5k × 20 × 20.
     weighted = (evecs[:, None, :] * (mass[:, None] * descr)[:, :, None]).reshape(n, -1)
     return (weighted.T @ evecs).reshape(descr.shape[1], k, k)
 
@@ -337,7 +337,7 @@ def orientation_operators(
     rot = np.cross(normal[:, None, :], grad_f)  # n × ∇f per face and descriptor
     # Φᵀ F2V X = Ψᵀ X with Ψ = F2Vᵀ Φ (F2V carries the vertex areas, so this is Φᵀ M ⟨n×∇f, ∇Φ⟩):
     # op_j = Ψᵀ Σ_a diag(rot_aj) ∇_a Φ, one descriptor at a time so that the [m, k] temporaries
-    # stay in cache (3× faster than one product over a [m, d·k] array at 5k vertices).
+    # stay in cache (40 ms a 5k-vertex shape, against 51 ms with one product over a [m, d·k] array).
     psi_t = np.ascontiguousarray((F2V.T @ phi).T)  # [k, m]
     k, d = phi.shape[1], rot.shape[1]
     ops = np.empty((d, k, k))
