@@ -34,7 +34,7 @@ from _results import load_results
 import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
-from torchfmap.pipeline import match_shapes
+from torchfmap.matching import match_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -110,7 +110,7 @@ def main() -> int:
                     sa, sb = get(a), get(b)
                     t = time.perf_counter()
                     if method == "torchfmap":
-                        p2p = match_shapes(sa, sb, cache=args.reuse_bases).p2p
+                        p2p = match_shapes(sa, sb, cache=args.reuse_bases).p2p_s2t
                     else:
                         p2p = run_pyfm(sa, sb, args, meshes)
                     sec = time.perf_counter() - t

@@ -35,8 +35,9 @@ import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file, read_vts
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
 from torchfmap.fmap import select_pointmap
-from torchfmap.learned import load_model, match_with_model, zoomout_size
-from torchfmap.pipeline import match_shapes
+from torchfmap.learned import load_model, zoomout_size
+from torchfmap.matching import match_with_model
+from torchfmap.matching import match_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("network", "network + ZoomOut", "classical", "network + ZoomOut, classical check")
@@ -67,11 +68,11 @@ def main() -> int:
     corr = {n: read_vts(data / "corres" / f"{n}.vts") for n in names}
     model = load_model(args.model)
     if args.k_final is None:
-        args.k_final = zoomout_size(int(model.hparams.k))
+        args.k_final = zoomout_size(int(model.config["k"]))
     t0 = time.perf_counter()
-    for n in names:  # warm-up: operators and bases into the cache, so the seconds below exclude them
-        match_with_model(shapes[n], shapes[n], model)
-        tfm.compute_basis(shapes[n].normalized(area=True, center=True), max(args.k_final, int(model.hparams.k_eig)))
+    shapes = {n: tfm.PreparedShape(s) for n, s in shapes.items()}  # each shape prepared once, its bases kept
+    for n in names:  # warm-up: operators and bases, so the seconds below exclude them
+        match_with_model(shapes[n], shapes[n], model, k_final=args.k_final)
     print(f"{len(pair_list)} pairs of {len(names)} shapes; operators and bases ready in {time.perf_counter() - t0:.0f} s", flush=True)
     out = Path(args.out)
     done = load_results(out, lambda r: (r["source"], r["target"]))
@@ -88,22 +89,22 @@ def main() -> int:
             best, scores = 0, []
             if args.rotations > 1:
                 t = time.perf_counter()
-                maps[ROTATION] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5, rotations=args.rotations).p2p
+                maps[ROTATION] = match_with_model(sa, sb, model, k_final=args.k_final, step=5, rotations=args.rotations).p2p_s2t
                 secs[ROTATION] = time.perf_counter() - t
             else:
                 t = time.perf_counter()
-                maps["network"] = match_with_model(sa, sb, model).p2p
+                maps["network"] = match_with_model(sa, sb, model, refine="none").p2p_s2t
                 secs["network"] = time.perf_counter() - t
                 t = time.perf_counter()
-                maps["network + ZoomOut"] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5).p2p
+                maps["network + ZoomOut"] = match_with_model(sa, sb, model, k_final=args.k_final, step=5).p2p_s2t
                 secs["network + ZoomOut"] = time.perf_counter() - t
             if args.finetune > 0:
                 t = time.perf_counter()
-                maps[finetuned] = match_with_model(sa, sb, model, zoomout_to=args.k_final, zoomout_step=5, finetune_steps=args.finetune).p2p
+                maps[finetuned] = match_with_model(sa, sb, model, k_final=args.k_final, step=5, finetune_steps=args.finetune).p2p_s2t
                 secs[finetuned] = time.perf_counter() - t
             if args.rotations <= 1 and not args.no_classical:
                 t = time.perf_counter()
-                maps["classical"] = match_shapes(sa, sb).p2p
+                maps["classical"] = match_shapes(sa, sb).p2p_s2t
                 secs["classical"] = time.perf_counter() - t
                 t = time.perf_counter()
                 bx = tfm.compute_basis(sb.normalized(area=True, center=True), args.k_final)
@@ -113,8 +114,8 @@ def main() -> int:
                 maps[METHODS[3]] = cands[best].numpy()
                 secs[METHODS[3]] = secs["network + ZoomOut"] + secs["classical"] + time.perf_counter() - t
             if geo_name != b:
-                geo_name, geo = b, GeodesicDistances(sb, memo=True)
-            errs = evaluate_pairs({b: (sb, geo)}, [(b, maps[m], corr[a], corr[b]) for m in methods])
+                geo_name, geo = b, GeodesicDistances(sb.shape, memo=True)
+            errs = evaluate_pairs({b: (sb.shape, geo)}, [(b, maps[m], corr[a], corr[b]) for m in methods])
             kept = ROTATION if args.rotations > 1 else ["network + ZoomOut", "classical"][best]
             r = {"source": a, "target": b, "kept": kept, "scores": scores,
                  "error": {m: 100 * float(e.mean()) for m, e in zip(methods, errs)}, "seconds": secs}

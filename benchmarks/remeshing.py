@@ -25,8 +25,9 @@ import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_vts, write_dataset
 from torchfmap.data.remesh import ground_truth_offset, remesh, transfer_correspondence
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
-from torchfmap.learned import load_model, match_with_model
-from torchfmap.pipeline import match_shapes
+from torchfmap.learned import load_model
+from torchfmap.matching import match_with_model
+from torchfmap.matching import match_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("original", "decimate", "decimate+subdivide")
@@ -71,10 +72,10 @@ def main() -> int:
             for a, b in pair_list:
                 t = time.perf_counter()
                 if method == "classical":
-                    p2p = match_shapes(shapes[a], shapes[b]).p2p
+                    p2p = match_shapes(shapes[a], shapes[b]).p2p_s2t
                 else:
-                    p2p = match_with_model(shapes[a], shapes[b], model, zoomout_to=(args.k_final or "auto") if method == "model+zoomout" else None,
-                                           zoomout_step=5).p2p
+                    p2p = (match_with_model(shapes[a], shapes[b], model, k_final=args.k_final or "auto", step=5)
+                           if method == "model+zoomout" else match_with_model(shapes[a], shapes[b], model, refine="none")).p2p_s2t
                 secs.append(time.perf_counter() - t)
                 geos.setdefault(b, GeodesicDistances(shapes[b]))
                 errs.append(100 * evaluate_pairs({b: (shapes[b], geos[b])}, [(b, p2p, gts[a], gts[b])])[0].mean())

@@ -48,16 +48,10 @@ def load_pair(synthetic: bool):
 
 def side(shape, k_eig: int, input_kind: str, n_wks: int):
     """A batched side dict as the data module makes it (unit area, centred)."""
-    from torchfmap.gradients import diffusion_operators
-    from torchfmap.training.datamodule import _batch_side, input_features, wks_features
+    from torchfmap.features import network_side
+    from torchfmap.prepared import PreparedShape
 
-    norm = shape.normalized()
-    ops = diffusion_operators(norm, k_eig)
-    xyz = torch.as_tensor(norm.verts, dtype=torch.float32)
-    w = wks_features(ops.evals, ops.evecs, ops.mass, n_wks) if "wks" in input_kind else None
-    s = {"name": shape.name, "feat": input_features(input_kind, xyz, w), "verts": xyz, "mass": ops.mass, "evals": ops.evals,
-         "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY}
-    return _batch_side(s)
+    return network_side(PreparedShape(shape), input_kind, n_wks, k_eig)
 
 
 def median_time(fn, runs: int) -> float:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import torchfmap.spectral as spectral
+import torchfmap.prepared as spectral  # where bases are solved and cached
 from torchfmap import Shape, cache_dir, clear_cache, compute_bases, compute_basis
 from torchfmap.eigensolver import can_fork
 from torchfmap.cache import cache_key, load_entry, save_entry
@@ -199,7 +199,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_cache, make_bumpy_sphere, mo
 
 def _concurrent_worker(verts, faces, k, directory, barrier, queue):
     try:
-        import torchfmap.spectral as spectral
+        import torchfmap.prepared as spectral
         from torchfmap import Shape, compute_basis
 
         real_save = spectral.save_entry

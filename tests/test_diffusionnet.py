@@ -13,7 +13,8 @@ import trimesh
 
 import torchfmap.gradients as G
 from torchfmap.descriptors import hks
-from torchfmap.gradients import diffusion_operators, gradient_operators, tangent_frames, vertex_normals
+from torchfmap import PreparedShape, diffusion_operators
+from torchfmap.gradients import gradient_operators, tangent_frames, vertex_normals
 from torchfmap.nn.networks import DiffusionNet, PointMLP
 from torchfmap.nn.networks.diffusionnet import LearnedTimeDiffusion, SpatialGradientFeatures, spectral_diffusion
 from torchfmap.shape import Shape, load_shape
@@ -264,8 +265,8 @@ def test_overfits_small_regression(blob_ops):
 
 @pytest.mark.skipif(not FAUST, reason="FAUST_r data not present")
 def test_faust_forward_backward(tmp_path, capsys):
-    s = load_shape(FAUST[0], normalize_area=True, center=True)
-    ops = diffusion_operators(s, k_eig=128, cache_dir=tmp_path)
+    s = PreparedShape(load_shape(FAUST[0]), cache_dir=tmp_path)
+    ops = s.diffusion_operators(128)
     net = DiffusionNet(3, 256, width=128, n_blocks=4)
     x = torch.as_tensor(s.verts, dtype=torch.float32)
     net(x, *ops.as_args()).square().mean().backward()  # warm-up

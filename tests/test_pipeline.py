@@ -12,7 +12,7 @@ from torchfmap.fmap import (
     adjoint_fmap_to_pointmap, compose, fmap_to_pointmap, icp_refine, invert, knn, pointmap_to_fmap,
     shape_difference_area, solve_fmap, transfer_function, transfer_labels, transfer_labels_p2p, zoomout,
 )
-from torchfmap.pipeline import match_shapes
+from torchfmap.matching import match_shapes
 
 
 def _rotation(seed: int) -> np.ndarray:
@@ -65,8 +65,8 @@ def test_knn_float32_search_is_exact_at_near_ties():
 def test_permutation_and_rotation_recovered_exactly(body):
     moved, inv = _permuted_rotated(body)
     res = match_shapes(body, moved, k_init=20, k_final=60, cache=False)
-    assert res.p2p.shape == (body.n_verts,)
-    assert (res.p2p == inv).mean() == 1.0
+    assert res.p2p_s2t.shape == (body.n_verts,)
+    assert (res.p2p_s2t == inv).mean() == 1.0
 
 
 def test_identity_roundtrip_fmap_pointmap(body):
@@ -148,7 +148,7 @@ def test_zoomout_does_not_increase_error_on_faust_pair(faust_dir):
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
     init = match_shapes(sa, sb, refine="none")
     zo = match_shapes(sa, sb)
-    e0, e1 = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p, ca, cb)])[0].mean() for r in (init, zo))
+    e0, e1 = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p_s2t, ca, cb)])[0].mean() for r in (init, zo))
     assert e1 <= e0
     assert e1 < 0.03  # a good pair: ZoomOut lands well under 3 (×100)
 

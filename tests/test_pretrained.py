@@ -8,7 +8,8 @@ import pytest
 
 import torchfmap as tfm
 from torchfmap.eval import evaluate_pairs
-from torchfmap.learned import PRETRAINED_DIR, load_model, match_with_model, zoomout_size
+from torchfmap.learned import PRETRAINED_DIR, load_model, zoomout_size
+from torchfmap.matching import match_with_model
 
 pytestmark = pytest.mark.skipif(
     not all((PRETRAINED_DIR / f).exists() for f in ("faust_r.ckpt", "faust_r_xyz.ckpt")), reason="no shipped models in this build"
@@ -20,9 +21,9 @@ def test_pretrained_maps_a_test_pair(faust_dir: Path):
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
     model = load_model("pretrained")
-    res = match_with_model(sa, sb, model, zoomout_to="auto", zoomout_step=5)
-    assert res.p2p.shape == (sa.n_verts,) and res.p2p.min() >= 0 and res.p2p.max() < sb.n_verts
-    err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
+    res = match_with_model(sa, sb, model, k_final="auto", step=5)
+    assert res.p2p_s2t.shape == (sa.n_verts,) and res.p2p_s2t.min() >= 0 and res.p2p_s2t.max() < sb.n_verts
+    err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean()
     assert err < 0.03  # measured 0.91 (×100) for this pair with the shipped WKS model (k = 128, ZoomOut to 200)
 
 
@@ -32,9 +33,9 @@ def test_classical_check_rescues_a_failed_pair(faust_dir: Path):
     a, b = "tr_reg_098", "tr_reg_080"
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
-    res = match_with_model(sa, sb, "faust_r_xyz", zoomout_to=100, zoomout_step=5, with_classical=True)
+    res = match_with_model(sa, sb, "faust_r_xyz", k_final=100, step=5, with_classical=True)
     assert set(res.scores) == {"model", "classical"}
-    err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean()
+    err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean()
     # Whichever the check keeps must be a good map: the model's own map here is not.
     assert err < 0.05, (res.method, res.scores, err)
     assert res.method == ("classical" if res.scores["classical"] < res.scores["model"] else "model")
@@ -46,9 +47,9 @@ def test_rotation_search_rescues_a_pose_the_network_misreads(faust_dir: Path):
     a, b = "tr_reg_081", "tr_reg_088"
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
-    plain = match_with_model(sa, sb, "faust_r_xyz", zoomout_to=100, zoomout_step=5)
-    searched = match_with_model(sa, sb, "faust_r_xyz", zoomout_to=100, zoomout_step=5, rotations=8)
-    e_plain, e_search = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p, ca, cb)])[0].mean() for r in (plain, searched))
+    plain = match_with_model(sa, sb, "faust_r_xyz", k_final=100, step=5)
+    searched = match_with_model(sa, sb, "faust_r_xyz", k_final=100, step=5, rotations=8)
+    e_plain, e_search = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p_s2t, ca, cb)])[0].mean() for r in (plain, searched))
     assert e_plain > 0.1 and e_search < 0.03, (e_plain, e_search)
     with pytest.raises(ValueError, match="rotations > 1 needs zoomout_to"):
         match_with_model(sa, sb, "faust_r_xyz", rotations=8)
@@ -67,8 +68,8 @@ def test_pretrained_is_rotation_invariant(faust_dir: Path):
     turned = tfm.Shape(sa.verts @ R.T + np.array([0.3, -1.0, 2.0]), sa.faces, name=a + "_turned")
     errs = []
     for src in (sa, turned):
-        res = match_with_model(src, sb, "pretrained")
-        errs.append(evaluate_pairs({0: (sb, None)}, [(0, res.p2p, ca, cb)])[0].mean())
+        res = match_with_model(src, sb, "pretrained", refine="none")
+        errs.append(evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean())
     assert errs[0] < 0.05, errs
     assert abs(errs[1] - errs[0]) < 0.002, errs
 
@@ -79,6 +80,6 @@ def test_zoomout_size_grows_from_the_model():
 
 def test_zoomout_must_grow_the_networks_map(faust_dir: Path):
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_080", "tr_reg_081"))
-    k = int(load_model("pretrained").hparams.k)
+    k = int(load_model("pretrained").config["k"])
     with pytest.raises(ValueError, match=f"would not grow the network's map of size k={k}"):
-        match_with_model(sa, sb, "pretrained", zoomout_to=k)
+        match_with_model(sa, sb, "pretrained", k_final=k)

@@ -56,7 +56,8 @@ def test_transfer_rejects_out_of_range_correspondence(make_bumpy_sphere):
 def test_pretrained_model_is_robust_to_remeshing(faust_dir: Path):
     pytest.importorskip("fast_simplification")
     from torchfmap.eval import evaluate_pairs
-    from torchfmap.learned import PRETRAINED_DIR, match_with_model
+    from torchfmap.learned import PRETRAINED_DIR
+    from torchfmap.matching import match_with_model
 
     if not (PRETRAINED_DIR / "faust_r.ckpt").exists():
         pytest.skip("no shipped model in this build")
@@ -67,7 +68,7 @@ def test_pretrained_model_is_robust_to_remeshing(faust_dir: Path):
     for kind in ("original", "decimate"):
         ss = shapes if kind == "original" else [remesh(s, "decimate") for s in shapes]
         cc = corrs if kind == "original" else [transfer_correspondence(s, c, r) for s, c, r in zip(shapes, corrs, ss)]
-        p2p = match_with_model(ss[0], ss[1], "pretrained").p2p
+        p2p = match_with_model(ss[0], ss[1], "pretrained", refine="none").p2p_s2t
         errors[kind] = evaluate_pairs({0: (ss[1], None)}, [(0, p2p, cc[0], cc[1])])[0].mean()
     # The bound: within 1.5x of the error on the original meshes (network alone).
     assert errors["decimate"] <= 1.5 * errors["original"], errors

@@ -123,17 +123,17 @@ def test_normalize_area_and_center(tmp_path, make_icosphere):
     raw = load_shape(p)
     assert raw.area() == pytest.approx(9 * s.area(), rel=1e-8)
 
-    a = load_shape(p, normalize_area=True)
+    a = raw.normalized(area=True, center=False)
     assert a.area() == pytest.approx(1.0, rel=1e-10)
     # area only: the scaling is about the origin, the centroid moves with it
     assert np.linalg.norm(a.verts.mean(0)) > 0.1
 
-    c = load_shape(p, center=True)
+    c = raw.normalized(area=False, center=True)
     cen = (c.face_areas()[:, None] * c.verts[c.faces].mean(1)).sum(0) / c.area()
     np.testing.assert_allclose(cen, 0.0, atol=1e-10)
     assert c.area() == pytest.approx(raw.area(), rel=1e-12)
 
-    both = load_shape(p, normalize_area=True, center=True)
+    both = raw.normalized()
     assert both.area() == pytest.approx(1.0, rel=1e-10)
     cen = (both.face_areas()[:, None] * both.verts[both.faces].mean(1)).sum(0)
     np.testing.assert_allclose(cen, 0.0, atol=1e-10)

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchfmap.training.datamodule import PairDataModule, collate_pair, random_rotation
+from torchfmap.features import random_rotation
+from torchfmap.training.datamodule import PairDataModule, collate_pair
 from torchfmap.training.module import FMapModule
 from torchfmap.training.run import apply_overrides, fit, load_config
 
@@ -104,7 +105,7 @@ def test_smoke_training_decreases_loss_and_reloads(tmp_cache, tmp_path):
     trained = s["module"].state_dict()
     for k, v in m.state_dict().items():
         assert torch.equal(v, trained[k]), k
-    assert m.hparams.k == cfg["model"]["k"] and m.hparams.k_eig == cfg["data"]["k_eig"]
+    assert m.hparams.k == cfg["model"]["k"] and m.config["k_eig"] == cfg["data"]["k_eig"]
 
 
 def test_resume_continues_from_its_step(tmp_cache, tmp_path):
@@ -163,20 +164,21 @@ def test_ddp_cpu_two_processes(tmp_cache, tmp_path):
 # ------------------------------------------------------------------------------------ matching
 def test_match_with_model_returns_valid_map(tmp_cache):
     from torchfmap.data.synthetic import articulated_body, remesh_variant
-    from torchfmap.learned import load_model, match_with_model
+    from torchfmap.learned import load_model
+    from torchfmap.matching import match_with_model
 
     torch.manual_seed(0)
     model = FMapModule(k_eig=24, width=16, n_blocks=2, out_channels=32, k=12, n_soft=200).eval()
     src = articulated_body(resolution=1, seed=3, name="src")
     tgt, _ = remesh_variant(articulated_body(resolution=1, seed=4, name="tgt"), seed=1)
-    for kw in ({}, {"zoomout_to": 30}, {"finetune_steps": 2}):
+    for kw in ({"refine": "none"}, {"k_final": 30}, {"finetune_steps": 2, "refine": "none"}):
         res = match_with_model(src, tgt, model, **kw)
-        assert res.p2p.shape == (src.n_verts,) and res.p2p.dtype.kind == "i"
-        assert res.p2p.min() >= 0 and res.p2p.max() < tgt.n_verts
-        k = kw.get("zoomout_to", 12)
-        assert tuple(res.fmap.shape) == (k, k) and torch.isfinite(res.fmap).all()
+        assert res.p2p_s2t.shape == (src.n_verts,) and res.p2p_s2t.dtype.kind == "i"
+        assert res.p2p_s2t.min() >= 0 and res.p2p_s2t.max() < tgt.n_verts
+        k = kw.get("k_final", 12)
+        assert tuple(res.fmap_t2s.shape) == (k, k) and torch.isfinite(res.fmap_t2s).all()
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    match_with_model(src, tgt, model, finetune_steps=2)
+    match_with_model(src, tgt, model, finetune_steps=2, refine="none")
     assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())  # fine-tuning works on a copy
     if not (Path(__import__("torchfmap").__file__).parent / "pretrained" / "faust_r.ckpt").exists():
         with pytest.raises(FileNotFoundError, match="no pretrained model"):

@@ -1,17 +1,22 @@
 """The ``torchfmap`` command line: precompute bases, manage the cache, match, evaluate, render.
 
+A thin adapter over the library: it reads arguments and files, calls :func:`torchfmap.match`,
+:func:`torchfmap.eval.evaluate_dataset` and :mod:`torchfmap.prepared`, and writes files. Every
+check on options lives in the library. Nothing here imports torch before a command needs it, so
+``--help`` and argument errors answer at once; ``match`` solves the bases in forked processes
+while torch loads.
+
 Maps on the command line speak the user's language: a map file has one line per SOURCE vertex,
 line ``i`` holding the 0-based index of the TARGET vertex that source vertex ``i`` maps to.
 
-Every user error (missing or unreadable file, bad map file, ``k`` too large, …) ends with one line
-on stderr starting with ``torchfmap: error:`` and exit status 2.
+Every user error (missing or unreadable file, bad map file, ``k`` too large, an option that does
+not apply, …) ends with one line on stderr starting with ``torchfmap: error:`` and exit status 2.
 """
 from __future__ import annotations
 
 import argparse
-import importlib
-import inspect
 import os
+import re
 import sys
 import time
 from collections import defaultdict
@@ -20,10 +25,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .defaults import CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, REFINE_DEFAULTS
+
 __all__ = ["main", "read_map_file", "CLIError"]
 
 PROG = "torchfmap"
 MESH_SUFFIXES = (".off", ".ply", ".obj")
+# argparse destinations passed to torchfmap.match under the same names
+_MATCH_OPTIONS = ("k_init", "k_final", "step", "descriptors", "refine", "w_desc", "w_lap", "w_dcomm", "w_orient",
+                  "mask", "finetune_steps", "rotations", "with_classical")
 
 
 class CLIError(ValueError):
@@ -41,25 +51,20 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(msg.split())
 
 
+def _as_flags(msg: str) -> str:
+    """A matcher message with its option names written as this command's flags."""
+    msg = re.sub(r"\boption (\w+)", r"\1", msg)
+    return re.sub(r"\b(" + "|".join(_MATCH_OPTIONS) + r")\b", lambda m: "--" + m.group(1).replace("_", "-"), msg)
+
+
 def _fmt_s(seconds: float) -> str:
     return f"{seconds:.2f} s" if seconds < 100 else f"{seconds / 60:.1f} min"
 
 
-def _match_defaults() -> dict[str, Any]:
-    from .pipeline import match_shapes
+def _prepared_pair(source: str, target: str, cache: bool = True):
+    """Load and prepare two shapes that must share a file format (the suffix decides)."""
+    from .prepared import PreparedShape
 
-    return {n: p.default for n, p in inspect.signature(match_shapes).parameters.items()
-            if p.default is not inspect.Parameter.empty}
-
-
-def _load(path: str) -> Any:
-    from .shape import load_shape
-
-    return load_shape(path)
-
-
-def _load_pair(source: str, target: str):
-    """Load two shapes that must share a file format (the suffix decides, case-insensitively)."""
     s_suf, t_suf = Path(source).suffix.lower(), Path(target).suffix.lower()
     for p in (source, target):
         if not Path(p).exists():
@@ -69,7 +74,7 @@ def _load_pair(source: str, target: str):
             f"source and target have different file formats ({source}: '{s_suf or 'none'}', "
             f"{target}: '{t_suf or 'none'}'); convert one so both use the same format"
         )
-    return _load(source), _load(target)
+    return PreparedShape.load(source, cache=cache), PreparedShape.load(target, cache=cache)
 
 
 def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.ndarray:
@@ -115,52 +120,63 @@ def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.n
     return arr
 
 
-def _write_map(path: str, p2p: np.ndarray) -> None:
+
+def _write_map(path: str | os.PathLike, p2p: np.ndarray) -> None:
+    """Write a map file atomically (temporary file + rename)."""
     out = Path(path)
-    if out.parent and not out.parent.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(out, np.asarray(p2p, dtype=np.int64), fmt="%d")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    np.savetxt(tmp, np.asarray(p2p, dtype=np.int64), fmt="%d")
+    os.replace(tmp, out)
+
+
+def _save_fmap(path: str, C) -> None:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp.npy")
+    np.save(tmp, C.detach().cpu().double().numpy())
+    os.replace(tmp, out)
 
 
 # --------------------------------------------------------------------------------------------- parser
 
 
 def _add_match_options(p: argparse.ArgumentParser) -> None:
-    d = _match_defaults()
-    g = p.add_argument_group("matching options (classical pipeline, see torchfmap.pipeline.match_shapes)")
-    g.add_argument("--k-init", type=int, metavar="K", default=d["k_init"], help=f"size of the initial map (default {d['k_init']})")
-    g.add_argument("--k-final", type=int, metavar="K", default=None,
-                   help=f"size after ZoomOut (default {d['k_final']}; with --model: from the model's k, min(200, max(100, 2k)))")
-    g.add_argument("--step", type=int, metavar="N", default=d["step"], help=f"ZoomOut step (default {d['step']})")
-    g.add_argument("--descriptors", default=d["descriptors"], choices=["wks", "hks", "wks+hks"],
-                   help=f"spectral descriptors (default {d['descriptors']})")
-    g.add_argument("--refine", default=d["refine"], choices=["zoomout", "icp", "none"],
-                   help=f"refinement (default {d['refine']})")
-    g.add_argument("--w-desc", type=float, metavar="W", default=d["w_desc"], help=f"descriptor preservation weight (default {d['w_desc']:g})")
-    g.add_argument("--w-lap", type=float, metavar="W", default=d["w_lap"], help=f"Laplacian commutativity weight (default {d['w_lap']:g})")
-    g.add_argument("--w-dcomm", type=float, metavar="W", default=d["w_dcomm"], help=f"descriptor commutativity weight (default {d['w_dcomm']:g})")
-    g.add_argument("--w-orient", type=float, metavar="W", default=d["w_orient"], help=f"orientation preservation weight (default {d['w_orient']:g})")
-    g.add_argument("--mask", default=d["mask"], choices=["difference", "resolvent"],
-                   help=f"Laplacian commutativity mask (default {d['mask']})")
+    c, r = CLASSICAL_DEFAULTS, REFINE_DEFAULTS
+    g = p.add_argument_group("classical pipeline (refused with --model)")
+    g.add_argument("--k-init", type=int, metavar="K", help=f"size of the solved map (default {c['k_init']})")
+    g.add_argument("--descriptors", choices=["wks", "hks", "wks+hks"], help=f"spectral descriptors (default {c['descriptors']})")
+    g.add_argument("--w-desc", type=float, metavar="W", help=f"descriptor preservation weight (default {c['w_desc']:g})")
+    g.add_argument("--w-lap", type=float, metavar="W", help=f"Laplacian commutativity weight (default {c['w_lap']:g})")
+    g.add_argument("--w-dcomm", type=float, metavar="W", help=f"descriptor commutativity weight (default {c['w_dcomm']:g})")
+    g.add_argument("--w-orient", type=float, metavar="W", help=f"orientation preservation weight (default {c['w_orient']:g})")
+    g.add_argument("--mask", choices=["difference", "resolvent"], help=f"Laplacian commutativity mask (default {c['mask']})")
+    g = p.add_argument_group("learned model")
     g.add_argument("--model", default=None, metavar="NAME_OR_PATH",
                    help="use a learned model instead of the classical pipeline: 'pretrained' (shipped, WKS input), "
                         "'faust_r_xyz' (shipped, xyz input) or a checkpoint from train.py")
-    g.add_argument("--finetune-steps", type=int, metavar="N", default=0,
-                   help="with --model: steps of per-pair test-time fine-tuning of the unsupervised loss (default 0)")
-    g.add_argument("--rotations", type=int, metavar="N", default=1,
-                   help="with --model: test-time search over N orientations of each shape about the up (y) axis, "
-                        "the candidates compared by ||C^T C - I|| after ZoomOut (default 1: none; for xyz-input models "
-                        "such as faust_r_xyz, whose maps depend on the input's orientation; ignored for WKS input)")
-    g.add_argument("--with-classical", action="store_true",
-                   help="with --model: also run the classical pipeline and keep the map closer to an isometry "
-                        "(smaller ||C^T C - I||); slower, far fewer failed pairs")
-    g.add_argument("--no-cache", action="store_true", help="do not read or write the basis cache")
+    g.add_argument("--finetune-steps", type=int, metavar="N",
+                   help=f"per-pair test-time fine-tuning steps of the unsupervised loss (default {MODEL_DEFAULTS['finetune_steps']})")
+    g.add_argument("--rotations", type=int, metavar="N",
+                   help="test-time search over N orientations of each shape about the model's up axis, the candidates "
+                        "compared by ||C^T C - I|| after ZoomOut (default 1: none; for xyz-input models such as "
+                        "faust_r_xyz; WKS input does not depend on orientation)")
+    g.add_argument("--with-classical", action="store_true", default=None,
+                   help="also run the classical pipeline and keep the map closer to an isometry (smaller ||C^T C - I||)")
+    g = p.add_argument_group("refinement (both paths)")
+    g.add_argument("--refine", choices=["zoomout", "icp", "none"], help="refinement (default zoomout)")
+    g.add_argument("--k-final", type=int, metavar="K",
+                   help=f"size after ZoomOut (default {r['classical']['k_final']}; with --model min(200, max(100, 2k)) "
+                        "for the model's k)")
+    g.add_argument("--step", type=int, metavar="N",
+                   help=f"ZoomOut step (default {r['classical']['step']}; with --model {r['model']['step']})")
+    g.add_argument("--no-cache", action="store_true", help="do not read or write the cache")
 
 
 def _match_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    return dict(k_init=args.k_init, k_final=args.k_final, step=args.step, descriptors=args.descriptors,
-                refine=args.refine, w_desc=args.w_desc, w_lap=args.w_lap, w_dcomm=args.w_dcomm,
-                w_orient=args.w_orient, mask=args.mask, cache=not args.no_cache)
+    """The matcher's options the user gave (the library supplies the defaults and refuses what
+    does not apply)."""
+    return {name: getattr(args, name) for name in _MATCH_OPTIONS if getattr(args, name, None) is not None}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -180,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "recursively) in FOLDER, as match and eval use it (unit area, centred), "
                                    "and store it in the cache. Already cached bases are skipped.")
     p.add_argument("folder", metavar="FOLDER")
-    p.add_argument("--k", type=int, default=128, help="number of eigenpairs (default 128; match uses up to max(k-init, k-final))")
+    p.add_argument("--k", type=int, default=128, help="number of eigenpairs (default 128; match uses up to k-final, "
+                                                      "200 with the pretrained model)")
     p.add_argument("--cache-dir", default=None, metavar="DIR", help="cache directory (default $TORCHFMAP_CACHE or ~/.cache/torchfmap)")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="parallel processes (default 1)")
 
@@ -188,12 +205,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("action", choices=["path", "clear"])
     p.add_argument("--cache-dir", default=None, metavar="DIR")
 
-    p = sub.add_parser("match", help="compute a point map from SOURCE to TARGET",
+    p = sub.add_parser("match", help="compute a point map from SOURCE to TARGET (or for every pair of a list)",
                        description="Match SOURCE to TARGET; writes one line per source vertex, the 0-based "
-                                   "index of its target vertex.")
-    p.add_argument("source", metavar="SOURCE")
-    p.add_argument("target", metavar="TARGET")
-    p.add_argument("-o", "--output", required=True, metavar="MAP.txt", help="map file to write")
+                                   "index of its target vertex. With --pairs FILE (one 'SOURCE TARGET' per "
+                                   "line), match every pair in one process, each shape prepared once, and "
+                                   "write OUT_DIR/<source stem>__<target stem>.txt.")
+    p.add_argument("source", metavar="SOURCE", nargs="?")
+    p.add_argument("target", metavar="TARGET", nargs="?")
+    p.add_argument("-o", "--output", required=True, metavar="MAP.txt|OUT_DIR", help="map file to write (a folder with --pairs)")
+    p.add_argument("--pairs", default=None, metavar="FILE",
+                   help="match every 'SOURCE TARGET' line of FILE (paths relative to the current folder, else to FILE's)")
+    p.add_argument("--save-fmap", default=None, metavar="C.npy",
+                   help="also write the functional map: a [k, k] float64 matrix taking spectral coefficients of a "
+                        "function on TARGET to those of its pull-back on SOURCE (a_source = C a_target), in the "
+                        "eigenbases of the unit-area, centred shapes")
     _add_match_options(p)
 
     p = sub.add_parser("eval", help="evaluate maps on a dataset with ground truth",
@@ -211,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default="pck.png", metavar="PCK.png", help="accuracy curve to write (default ./pck.png)")
     p.add_argument("--maps-dir", default=None, metavar="DIR",
                    help="evaluate precomputed maps DIR/SOURCE__TARGET.txt instead of matching")
+    p.add_argument("--geodesics", default="exact", choices=["exact", "heat"],
+                   help="geodesic distances: exact (MMP, as published tables; default) or the heat method "
+                        "(faster on large meshes, reads about 9%% low on FAUST_r)")
     _add_match_options(p)
 
     p = sub.add_parser("render", help="draw a correspondence as a PNG",
@@ -229,131 +257,143 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------------------------- commands
 
 
-def _check_k(args: argparse.Namespace, *shapes) -> None:
-    """Raise CLIError unless the k options suit every shape (``Shape`` or ``(label, n_verts)``).
-
-    Fills in the classical default of ``--k-final``; with ``--model`` an unset ``--k-final`` stays
-    ``None`` (the model's size decides, see :func:`torchfmap.learned.zoomout_size`)."""
-    if args.k_final is None and getattr(args, "model", None) is None:
-        args.k_final = _match_defaults()["k_final"]
-    k_final = args.k_final if args.k_final is not None else args.k_init
-    k_basis = max(args.k_init, k_final if args.refine == "zoomout" else args.k_init)
-    for name, val in (("--k-init", args.k_init), ("--k-final", k_final), ("--step", args.step)):
-        if val < 1:
-            raise CLIError(f"{name} must be at least 1, got {val}")
-    if args.refine == "zoomout" and getattr(args, "model", None) is None and args.k_final < args.k_init:
-        raise CLIError(f"--k-final ({args.k_final}) must be at least --k-init ({args.k_init})")
-    if getattr(args, "model", None) is None and (args.w_dcomm > 0 or args.w_orient > 0):
-        # With operator terms, solve_fmap builds dense k_init² × k_init² systems (a few at once):
-        # refuse sizes that cannot fit in memory instead of being killed by the OS.
-        need = 4 * 8 * args.k_init**4
-        phys = _physical_memory()
-        if phys is not None and need > 0.8 * phys:
-            raise CLIError(f"--k-init {args.k_init} needs about {need / 2**30:.0f} GiB for the dense solve of the "
-                           f"commutativity/orientation terms but this machine has {phys / 2**30:.0f} GiB; use a "
-                           "smaller --k-init (typically 20-60, ZoomOut grows the map) or --w-dcomm 0 --w-orient 0")
-    for s in shapes:
-        label, n = s if isinstance(s, tuple) else (s._label(), s.n_verts)
-        if k_basis > n - 1:
-            flag = "--k-final" if k_basis == k_final and args.refine == "zoomout" else "--k-init"
-            raise CLIError(f"{flag} {k_basis} is above n - 1 = {n - 1} for {label} ({n} vertices)")
-
-
-def _physical_memory() -> int | None:
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, ValueError, OSError):
-        return None
-
-
-def _learned_matcher():
-    """``torchfmap.learned.match_with_model`` or a CLIError when this build has none."""
-    msg = "learned models are not available in this build"
-    try:
-        mod = importlib.import_module("torchfmap.learned")
-    except ModuleNotFoundError as exc:
-        if exc.name in ("torchfmap.learned", "torchfmap"):
-            raise CLIError(msg) from None
-        raise CLIError(f"{msg} ({_one_line(exc)})") from None
-    except ImportError as exc:
-        raise CLIError(f"{msg} ({_one_line(exc)})") from None
-    fn = getattr(mod, "match_with_model", None)
-    if fn is None:
-        raise CLIError(f"{msg} (torchfmap.learned has no match_with_model)")
-    return fn
-
-
-def _run_match(source, target, args: argparse.Namespace, matcher=None):
-    """(p2p [n_source], timings, info) with the classical pipeline or, with --model, a learned one;
-    ``info``: what produced the map and the candidates' scores, when the matcher says."""
-    kwargs = _match_kwargs(args)
-    rotations = getattr(args, "rotations", 1)
-    if rotations < 1 or (rotations > 1 and (args.model is None or args.refine != "zoomout")):
-        raise CLIError(f"--rotations {rotations}: needs N >= 1, and N > 1 needs --model with ZoomOut refinement")
+def _basis_size(args: argparse.Namespace) -> int:
+    """The basis the match will need, as far as it is known before torch loads (for a model, the
+    size the shipped models need; a larger need is solved when the model is read)."""
+    refine = args.refine or "zoomout"
     if args.model is not None:
-        # The learned path refines with ZoomOut to --k-final when --refine zoomout (the default).
-        zoom = (args.k_final if args.k_final is not None else "auto") if args.refine == "zoomout" else None
-        kwargs.update(zoomout_to=zoom, zoomout_step=args.step,
-                      finetune_steps=getattr(args, "finetune_steps", 0), with_classical=getattr(args, "with_classical", False),
-                      rotations=rotations)
-        fn = matcher or _learned_matcher()
-        params = inspect.signature(fn).parameters
-        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-            kwargs = {k: v for k, v in kwargs.items() if k in params}
-        t0 = time.perf_counter()
-        res = fn(source, target, args.model, **kwargs)
-        p2p = getattr(res, "p2p", res)
-        timings = dict(getattr(res, "timings", None) or {"model": time.perf_counter() - t0})
-    else:
-        from .pipeline import match_shapes
+        return max(MODEL_BASIS_GUESS, args.k_final or 0)
+    k_init = args.k_init or CLASSICAL_DEFAULTS["k_init"]
+    return max(k_init, args.k_final or REFINE_DEFAULTS["classical"]["k_final"]) if refine == "zoomout" else k_init
 
-        res = match_shapes(source, target, **kwargs)
-        p2p, timings = res.p2p, dict(res.timings)
-    p2p = np.asarray(p2p.detach().cpu().numpy() if hasattr(p2p, "detach") else p2p, dtype=np.int64).reshape(-1)
-    if p2p.shape[0] != source.n_verts:
-        raise CLIError(f"the matcher returned {p2p.shape[0]} entries for a source of {source.n_verts} vertices")
-    info = {"method": getattr(res, "method", None), "scores": dict(getattr(res, "scores", None) or {})}
-    return p2p, timings, info
+
+def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
+    """``torchfmap.match`` with this command's options, imported while the bases of ``shapes``
+    are solved in forked processes (torch takes about as long to load as two bases to solve)."""
+    from .prepared import bases_in_background
+
+    k = _basis_size(args)
+    with bases_in_background([s for s in shapes if 1 <= k < s.n_verts], k):
+        from .matching import match
+        from .learned import load_model
+
+        model = None if args.model is None else load_model(args.model)
+    kwargs = _match_kwargs(args)
+
+    def run(source, target):
+        try:
+            return match(source, target, model, cache=not args.no_cache, **kwargs)
+        except ValueError as exc:
+            raise CLIError(_as_flags(_one_line(exc))) from None
+
+    return run
 
 
 def cmd_match(args: argparse.Namespace) -> int:
-    matcher = _learned_matcher() if args.model is not None else None  # fail before the slow part
+    if args.pairs is not None:
+        return _match_pairs(args)
+    if args.source is None or args.target is None:
+        raise CLIError("match needs SOURCE and TARGET, or --pairs FILE")
     t_all = time.perf_counter()
-    source, target = _load_pair(args.source, args.target)
+    source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache)
     t_load = time.perf_counter() - t_all
-    _check_k(args, source, target)
-    print(f"source {args.source}: {source.n_verts} vertices, {source.n_faces} faces")
-    print(f"target {args.target}: {target.n_verts} vertices, {target.n_faces} faces")
-    if args.model is not None:
-        print(f"matching with model {args.model}"
-              + (f", ZoomOut to {args.k_final if args.k_final is not None else 'the model default'} (step {args.step})"
-                 if args.refine == "zoomout" else ""))
-    else:
-        print(f"matching: {args.descriptors} descriptors, k {args.k_init}"
-              + (f" -> {args.k_final} (ZoomOut, step {args.step})" if args.refine == "zoomout" else f", refine {args.refine}"))
-    p2p, timings, info = _run_match(source, target, args, matcher)
-    if info["scores"]:
-        print("  candidates (||C^T C - I||, smaller is kept): "
-              + ", ".join(f"{k} {v:.3f}" for k, v in info["scores"].items()) + f" -> kept {info['method']}")
+    print(f"source {args.source}: {source.n_verts} vertices, {source.shape.n_faces} faces")
+    print(f"target {args.target}: {target.n_verts} vertices, {target.shape.n_faces} faces")
     t0 = time.perf_counter()
-    _write_map(args.output, p2p)
+    run = _matcher(args, (source, target))
+    t_import = time.perf_counter() - t0
+    res = run(source, target)
+    if res.scores:
+        print("  candidates (||C^T C - I||, smaller is kept): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in res.scores.items()) + f" -> kept {res.method}")
+    t0 = time.perf_counter()
+    _write_map(args.output, res.p2p_s2t)
+    if args.save_fmap:
+        _save_fmap(args.save_fmap, res.fmap_t2s)
     t_write = time.perf_counter() - t0
-    steps = {"load": t_load, **timings, "write": t_write}
-    for name, sec in steps.items():
+    timings = {"load": t_load, "start-up": t_import, **res.timings, "write": t_write}
+    for name, sec in timings.items():
         print(f"  {name:<12s} {_fmt_s(sec):>10s}")
-    total = time.perf_counter() - t_all
-    print(f"  {'total':<12s} {_fmt_s(total):>10s}")
-    hit = np.unique(p2p).size
-    print(f"wrote {args.output}: {p2p.shape[0]} lines (target vertex of each source vertex; "
-          f"{hit} of {target.n_verts} target vertices hit)")
+    print(f"  {'total':<12s} {_fmt_s(time.perf_counter() - t_all):>10s}")
+    hit = np.unique(res.p2p_s2t).size
+    print(f"wrote {args.output}: {res.p2p_s2t.shape[0]} lines (target vertex of each source vertex; "
+          f"{hit} of {target.n_verts} target vertices hit; {res.method})")
+    if args.save_fmap:
+        print(f"wrote {args.save_fmap}: {tuple(res.fmap_t2s.shape)} functional map, target coefficients -> source coefficients")
+    return 0
+
+
+def _read_pair_list(path: str) -> list[tuple[str, str]]:
+    """``(source, target)`` paths from a pairs file (``#`` comments and blank lines ignored)."""
+    p = Path(path)
+    if not p.is_file():
+        raise CLIError(f"{p}: no such pairs file")
+    out = []
+    for lineno, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        tok = line.split("#", 1)[0].split()
+        if not tok:
+            continue
+        if len(tok) != 2:
+            raise CLIError(f"{p}:{lineno}: expected 'SOURCE TARGET', got {len(tok)} fields")
+        resolved = []
+        for t in tok:
+            cand = Path(t) if Path(t).is_absolute() or Path(t).exists() else p.parent / t
+            if not cand.exists():
+                raise CLIError(f"{p}:{lineno}: {t}: no such file")
+            resolved.append(str(cand))
+        out.append((resolved[0], resolved[1]))
+    if not out:
+        raise CLIError(f"{p}: no pairs")
+    return out
+
+
+def _match_pairs(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .prepared import PreparedShape
+
+    if args.source is not None or args.target is not None:
+        raise CLIError("give SOURCE TARGET or --pairs FILE, not both")
+    if args.save_fmap:
+        raise CLIError("--save-fmap writes one matrix; it does not apply to --pairs")
+    pair_list = _read_pair_list(args.pairs)
+    out_dir = Path(args.output)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CLIError(f"{out_dir}: exists and is not a folder (with --pairs, -o names the output folder)")
+    names: dict[str, str] = {}
+    for a, b in pair_list:
+        name = f"{Path(a).stem}__{Path(b).stem}.txt"
+        if names.setdefault(name, f"{a} {b}") != f"{a} {b}":
+            raise CLIError(f"pairs '{names[name]}' and '{a} {b}' would both write {out_dir / name}")
+    t_all = time.perf_counter()
+    prepared: dict[str, PreparedShape] = {}
+    for path in dict.fromkeys(p for pr in pair_list for p in pr):
+        prepared[path] = PreparedShape.load(path, cache=not args.no_cache)
+    print(f"{len(pair_list)} pairs of {len(prepared)} shapes from {args.pairs} -> {out_dir}/")
+    run = _matcher(args, [prepared[p] for p in pair_list[0]])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    methods: dict[str, int] = defaultdict(int)
+    with tqdm(pair_list, unit="pair", desc="match", file=sys.stderr, dynamic_ncols=True) as bar:
+        for a, b in bar:
+            bar.set_postfix_str(f"{Path(a).stem}->{Path(b).stem}", refresh=False)
+            res = run(prepared[a], prepared[b])
+            _write_map(out_dir / f"{Path(a).stem}__{Path(b).stem}.txt", res.p2p_s2t)
+            methods[res.method] += 1
+    wall = time.perf_counter() - t_all
+    print(f"wrote {len(pair_list)} maps to {out_dir}/ in {_fmt_s(wall)} ({_fmt_s(wall / len(pair_list))} a pair; "
+          + ", ".join(f"{n} {m}" for m, n in methods.items()) + ")")
     return 0
 
 
 def cmd_render(args: argparse.Namespace) -> int:
+    from .shape import load_shape
     from .viz import render_correspondence
 
     t0 = time.perf_counter()
-    source, target = _load_pair(args.source, args.target)
+    for p in (args.source, args.target):
+        if not Path(p).exists():
+            raise CLIError(f"{p}: no such file")
+    source, target = load_shape(args.source), load_shape(args.target)
     p2p = read_map_file(args.map, source.n_verts, target.n_verts)
     title = args.title if args.title is not None else f"{source.name} -> {target.name}"
     render_correspondence(source, target, p2p, args.output, title=title, up=args.up, azimuth=args.azimuth)
@@ -373,33 +413,20 @@ def cmd_cache(args: argparse.Namespace) -> int:
     return 0
 
 
-def _basis_is_cached(shape, k: int, cache_dir: str | None) -> bool:
-    """Whether :func:`compute_basis` would read ``k`` pairs for ``shape`` from the cache (default settings)."""
-    from .cache import cache_key, load_entry
-
-    key = cache_key("basis", shape.verts, shape.faces, {"laplacian": "cotan", "mass": "lumped"})
-    entry = load_entry(key, cache_dir)
-    return entry is not None and entry["evals"].shape[0] >= k
-
-
 def _precompute_one(path: str, k: int, cache_dir: str | None) -> tuple[str, str, int, float, str]:
     """Worker: ``(path, status, n_verts, seconds, message)``, status ``computed``/``cached``/``failed``."""
     t0 = time.perf_counter()
     try:
-        from .shape import load_shape
-        from .spectral import compute_basis
+        from .prepared import PreparedShape
 
-        shape = load_shape(path)
-        if k > shape.n_verts - 1:
-            raise CLIError(f"{path}: --k {k} is above n - 1 = {shape.n_verts - 1}")
-        # match/eval compute bases on unit-area, centred copies: cache exactly those.
-        shape = shape.normalized(area=True, center=True)
-        if _basis_is_cached(shape, k, cache_dir):
+        shape = PreparedShape.load(path, cache_dir=cache_dir)  # match and eval prepare shapes the same way
+        shape.check_k(k, "--k")
+        if shape.cached_basis(k) is not None:
             return path, "cached", shape.n_verts, time.perf_counter() - t0, ""
-        compute_basis(shape, k, cache=True, cache_dir=cache_dir)
+        shape.basis_arrays(k)
         return path, "computed", shape.n_verts, time.perf_counter() - t0, ""
     except (ValueError, OSError) as exc:  # ShapeError is a ValueError
-        return path, "failed", 0, time.perf_counter() - t0, _one_line(exc)
+        return path, "failed", 0, time.perf_counter() - t0, f"{path}: {_one_line(exc)}"
 
 
 def cmd_precompute(args: argparse.Namespace) -> int:
@@ -511,84 +538,57 @@ def _eval_pairs(args: argparse.Namespace, all_names) -> list[tuple[str, str]]:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from .data.datasets import ShapeDataset
-    from .eval import evaluate_pairs, pck_curve
+    from .eval import evaluate_dataset, pck_curve
     from .viz import plot_pck
 
-    matcher = _learned_matcher() if args.model is not None and args.maps_dir is None else None
     root = Path(args.dataset)
     if not root.is_dir():
         raise CLIError(f"{root}: no such dataset folder")
     if not (root / args.shapes_dir).is_dir():
         raise CLIError(f"{root}: has no {args.shapes_dir}/ folder of shapes (expected {root / args.shapes_dir})")
-    if args.maps_dir is not None and not Path(args.maps_dir).is_dir():
-        raise CLIError(f"{args.maps_dir}: no such maps folder")
     has_corr = (root / "corres").is_dir()
     pair_list = _eval_pairs(args, lambda: ShapeDataset(
         root, shape_dir=args.shapes_dir, same_connectivity=not has_corr, cache=False).names)
-    names = sorted({n for pr in pair_list for n in pr})
-    ds = ShapeDataset(root, names=names, shape_dir=args.shapes_dir, same_connectivity=not has_corr, cache=True)
-    print(f"{len(pair_list)} pairs of {len(names)} shapes from {root}"
+    if args.maps_dir is not None:
+        maps = Path(args.maps_dir)
+        if not maps.is_dir():
+            raise CLIError(f"{maps}: no such maps folder")
+        given = {k for k, v in vars(args).items() if k in _MATCH_OPTIONS and v is not None} | ({"model"} if args.model else set())
+        if given:
+            raise CLIError(f"--{sorted(given)[0].replace('_', '-')} applies to matching, not to --maps-dir (maps are read)")
+        for a, b in pair_list:  # fail before any work when a map is missing
+            if not (maps / f"{a}__{b}.txt").is_file():
+                raise CLIError(f"{maps / f'{a}__{b}.txt'}: no such map file (maps are named SOURCE__TARGET.txt)")
+
+        def mapper(source, target, sname, tname):
+            return read_map_file(maps / f"{sname}__{tname}.txt", source.n_verts, target.n_verts)
+    else:
+        run = None
+
+        def mapper(source, target, sname, tname):
+            nonlocal run
+            if run is None:
+                run = _matcher(args, (source, target))
+            return run(source, target).p2p_s2t
+    print(f"{len(pair_list)} pairs of {len({n for pr in pair_list for n in pr})} shapes from {root}"
           + ("" if has_corr else " (no corres/: identity ground truth)")
-          + (f"; maps from {args.maps_dir}" if args.maps_dir else ""))
-    # Group by target so each target's geodesic solver is built once and then dropped.
-    by_target: dict[str, list[tuple[int, str]]] = defaultdict(list)
-    for i, (a, b) in enumerate(pair_list):
-        by_target[b].append((i, a))
-    if args.maps_dir is not None:  # fail before any work when a map is missing
-        for a, b in pair_list:
-            if not (Path(args.maps_dir) / f"{a}__{b}.txt").is_file():
-                raise CLIError(f"{Path(args.maps_dir) / f'{a}__{b}.txt'}: no such map file (maps are named SOURCE__TARGET.txt)")
-    elif args.model is None:
-        _check_k(args, *[(str(ds.files[n]), ds.vertex_count(n)) for n in names])
-    errors: list[np.ndarray | None] = [None] * len(pair_list)
-    match_time = eval_time = 0.0
+          + (f"; maps from {args.maps_dir}" if args.maps_dir else "") + f"; {args.geodesics} geodesics")
     t_start = time.perf_counter()
-    bar = tqdm(total=len(pair_list), unit="pair", desc="eval", file=sys.stderr, dynamic_ncols=True)
-    try:
-        for tname, items in by_target.items():
-            target = ds[tname]
-            jobs, idx = [], []
-            for i, sname in items:
-                source = ds[sname]
-                t0 = time.perf_counter()
-                if args.maps_dir is not None:
-                    p2p = read_map_file(Path(args.maps_dir) / f"{sname}__{tname}.txt",
-                                        source["shape"].n_verts, target["shape"].n_verts)
-                else:
-                    _check_k(args, source["shape"], target["shape"])
-                    p2p, _, _ = _run_match(source["shape"], target["shape"], args, matcher)
-                match_time += time.perf_counter() - t0
-                if source["corr"].shape != target["corr"].shape:
-                    raise CLIError(f"{sname} and {tname} have ground truth of different lengths "
-                                   f"({source['corr'].size} vs {target['corr'].size} rows)")
-                jobs.append((tname, p2p, source["corr"], target["corr"]))
-                idx.append(i)
-                bar.set_postfix_str(f"{sname}->{tname}", refresh=False)
-                bar.update()
-            t0 = time.perf_counter()
-            for i, e in zip(idx, evaluate_pairs({tname: (target["shape"], None)}, jobs)):
-                errors[i] = e
-            eval_time += time.perf_counter() - t0
-    finally:
-        bar.close()
-    per_pair = np.array([float(np.mean(e)) for e in errors])  # type: ignore[arg-type]
-    n = len(pair_list)
+    ev = evaluate_dataset(root, pair_list, mapper, shapes_dir=args.shapes_dir, method=args.geodesics)
+    per_pair, n = ev.per_pair, len(pair_list)
     what = "maps read" if args.maps_dir else "matching"
     print()
     print(f"{'pairs':>6s}  {'mean x100':>10s}  {'median x100':>11s}  {'s/pair':>8s}")
     print(f"{n:>6d}  {100 * per_pair.mean():>10.2f}  {100 * np.median(per_pair):>11.2f}  "
-          f"{(match_time + eval_time) / n:>8.2f}")
-    print(f"(per-pair mean geodesic error / sqrt(area); {what} {match_time / n:.2f} s/pair, "
-          f"geodesic evaluation {eval_time / n:.2f} s/pair, total {_fmt_s(time.perf_counter() - t_start)})")
+          f"{(ev.match_seconds + ev.eval_seconds) / n:>8.2f}")
+    print(f"(per-pair mean {args.geodesics} geodesic error / sqrt(area); {what} {ev.match_seconds / n:.2f} s/pair, "
+          f"geodesic evaluation {ev.eval_seconds / n:.2f} s/pair, total {_fmt_s(time.perf_counter() - t_start)})")
     worst = int(np.argmax(per_pair))
     print(f"worst pair: {pair_list[worst][0]} -> {pair_list[worst][1]} ({100 * per_pair[worst]:.2f})")
     label = f"model {args.model}" if args.model and not args.maps_dir else (
-        f"maps {Path(args.maps_dir).name}" if args.maps_dir else f"{args.descriptors} + {args.refine}")
-    curve = pck_curve(errors)  # type: ignore[arg-type]
-    plot_pck({f"{label}, {n} pairs, mean {100 * per_pair.mean():.2f}": curve}, args.plot,
+        f"maps {Path(args.maps_dir).name}" if args.maps_dir else f"{args.descriptors or 'wks'} + {args.refine or 'zoomout'}")
+    plot_pck({f"{label}, {n} pairs, mean {100 * per_pair.mean():.2f}": pck_curve(ev.errors)}, args.plot,
              title=f"{root.name}: accuracy")
     print(f"wrote {args.plot}")
     return 0
@@ -600,8 +600,6 @@ _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_matc
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``torchfmap`` command line; returns the exit status (0 ok, 2 user error)."""
-    from .shape import ShapeError
-
     parser = build_parser()
     try:
         args = parser.parse_args(None if argv is None else list(argv))
@@ -609,7 +607,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
         return _COMMANDS[args.command](args)
-    except (CLIError, ShapeError, ValueError, FileNotFoundError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # CLIError and ShapeError are ValueErrors; FileNotFoundError an OSError
         sys.stdout.flush()
         print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
         return 2

@@ -10,7 +10,7 @@ import math
 
 import torch
 
-__all__ = ["hks", "wks", "landmark_hks", "landmark_wks", "hks_times", "wks_energies"]
+__all__ = ["hks", "wks", "landmark_hks", "landmark_wks", "hks_times", "wks_energies", "spectral_descriptors"]
 
 
 def _positive(evals: torch.Tensor) -> torch.Tensor:
@@ -102,3 +102,20 @@ def landmark_wks(evals: torch.Tensor, evecs: torch.Tensor, landmarks: torch.Tens
     g = _wks_filters(evals, n_energies)
     g = g / g.sum(-1, keepdim=True).clamp_min(torch.finfo(g.dtype).tiny)
     return _landmark(evecs, g, landmarks)
+
+
+def spectral_descriptors(basis, kind: str = "wks", n_descr: int = 100, step: int = 5) -> torch.Tensor:
+    """Descriptors ``[n, ⌈n_descr/step⌉]`` of a :class:`~torchfmap.SpectralBasis` (``"wks"``,
+    ``"hks"`` or ``"wks+hks"``: every ``step``-th of ``n_descr`` energies or times), each column
+    scaled to unit M-norm, in the basis's dtype."""
+    parts = []
+    for name in kind.split("+"):
+        if name == "wks":
+            parts.append(wks(basis.evals, basis.evecs, n_descr)[:, ::step])
+        elif name == "hks":
+            parts.append(hks(basis.evals, basis.evecs, n_descr)[:, ::step])
+        else:
+            raise ValueError(f"unknown descriptor {name!r} (expected 'wks', 'hks' or 'wks+hks')")
+    d = torch.cat(parts, 1)
+    norm = torch.sqrt((basis.mass[:, None] * d**2).sum(0))
+    return d / norm.clamp_min(torch.finfo(d.dtype).tiny)

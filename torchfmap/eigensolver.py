@@ -24,23 +24,18 @@ the two slices are joined by index, checked against each other where they overla
 """
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import mmap
 import multiprocessing as mp
-import os
-import signal
-import sys
-import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .parallel import can_fork, forked, single_threaded_blas
 
-__all__ = ["eigsh_smallest", "relative_residuals", "can_fork", "forked", "single_threaded_blas"]
+__all__ = ["eigsh_smallest", "relative_residuals"]
 
 
 def relative_residuals(W: sp.spmatrix, M: np.ndarray | sp.spmatrix, evals: np.ndarray, evecs: np.ndarray) -> np.ndarray:
@@ -223,17 +218,6 @@ def _has_repeated(evals: np.ndarray) -> bool:
     return bool(np.any(np.diff(e) <= 1e-9 * np.abs(e).max()))
 
 
-def can_fork() -> bool:
-    """Whether work may be split with a forked child process here: Linux, two or more CPUs
-    available, no other Python thread running (forking is only safe while no other thread can hold
-    a lock the child would need), not a daemonic pool worker, and not told to use one thread
-    (``OPENBLAS_NUM_THREADS``/``OMP_NUM_THREADS`` = 1: a worker of a pool that shares out the cores)."""
-    one_thread = os.environ.get("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS")) == "1"
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return (sys.platform.startswith("linux") and cpus >= 2 and not one_thread and threading.active_count() == 1
-            and not mp.current_process().daemon)
-
-
 def _slicing_pays(workers: int | None, n: int, k: int) -> bool:
     if workers is not None:
         if workers not in (1, 2):
@@ -241,48 +225,6 @@ def _slicing_pays(workers: int | None, n: int, k: int) -> bool:
         return workers == 2 and "fork" in mp.get_all_start_methods()
     # measured: slicing loses below these (a second factorisation and a fork for few pairs)
     return n >= 2000 and (k >= 60 or (k >= 40 and n >= 4000)) and can_fork()
-
-
-@contextlib.contextmanager
-def forked(fn: Callable, *args) -> Iterator[Callable[[], object]]:
-    """Run ``fn(*args)`` in a forked child process while the ``with`` block runs.
-
-    Yields ``result()``, which waits for the child and returns what ``fn`` returned, the exception
-    it raised, or ``None`` if the child died. Leaving the block before ``result()`` has returned
-    (an error, an interrupt) stops the child; the child is always reaped.
-    """
-    ctx = mp.get_context("fork")
-    receive, send = ctx.Pipe(duplex=False)
-    child = ctx.Process(target=_child_main, args=(send, fn, args), daemon=True)
-    child.start()
-    send.close()
-    got: list = []
-
-    def result():
-        try:
-            got.append(receive.recv())
-        except EOFError:  # the child died (killed, out of memory)
-            got.append(None)
-        return got[0]
-
-    try:
-        yield result
-    finally:
-        receive.close()
-        if not got:
-            child.terminate()
-        child.join()
-
-
-def _child_main(send, fn: Callable, args: tuple) -> None:
-    # Ctrl-C reaches the whole process group: the parent decides, and stops this child itself.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        send.send(fn(*args))
-    except Exception as exc:  # reported to the parent, which decides what to do
-        send.send(exc)
-    finally:
-        send.close()
 
 
 def _slice_plan(k: int, area: float) -> tuple[int, int, float]:
@@ -398,38 +340,6 @@ def _stitch(low: tuple[np.ndarray, np.ndarray], high: tuple[np.ndarray, np.ndarr
     evals = np.concatenate([la[:c], lb[c - first : k - first]])
     evecs = np.concatenate([xa[:, :c], xb[:, c - first : k - first]], axis=1)
     return evals, evecs
-
-
-@contextlib.contextmanager
-def single_threaded_blas() -> Iterator[None]:
-    """Limit every loaded OpenBLAS (NumPy's and SciPy's copies) to one thread, then restore it.
-
-    What threadpoolctl does, for the two libraries NumPy and SciPy wheels ship; anything else is
-    left as it is.
-    """
-    restore = []
-    try:
-        with open("/proc/self/maps") as f:
-            paths = sorted({line.split()[-1] for line in f if "openblas" in line.lower() and ".so" in line})
-    except OSError:
-        paths = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for suffix in ("", "64_"):
-            get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None) or getattr(lib, f"openblas_get_num_threads{suffix}", None)
-            set_ = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None) or getattr(lib, f"openblas_set_num_threads{suffix}", None)
-            if get is not None and set_ is not None:
-                restore.append((set_, get()))
-                set_(1)
-                break
-    try:
-        yield
-    finally:
-        for set_, n in restore:
-            set_(n)
 
 
 def _shifted_solver(A: sp.spmatrix) -> tuple[Callable[[np.ndarray], np.ndarray], int | None]:

@@ -8,11 +8,11 @@ is exact for functions linear in space on a flat neighbourhood. The two componen
 operators ``gradX``, ``gradY`` ``[n, n]`` (units 1/length); the 3D gradient is
 ``gradX f · basisX + gradY f · basisY``.
 
-All functions in this module except :func:`diffusion_operators` are pure numpy/scipy.
+The operators of a prepared shape are built and cached by
+:meth:`torchfmap.prepared.PreparedShape.diffusion_operators`.
 """
 from __future__ import annotations
 
-import os
 import warnings
 from dataclasses import dataclass
 
@@ -20,20 +20,16 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .cache import cache_key, load_entry, save_entry
-from .shape import Shape
-from .spectral import compute_basis
 
 __all__ = [
     "vertex_normals",
     "tangent_frames",
     "neighbourhood_edges",
     "gradient_operators",
+    "gradient_arrays",
+    "to_torch_sparse",
     "DiffusionOperators",
-    "diffusion_operators",
 ]
-
-_GRAD_VERSION = 1  # bump when the gradient construction changes (invalidates cached operators)
 
 
 def _knn(verts: np.ndarray, k: int) -> np.ndarray:
@@ -216,7 +212,26 @@ class DiffusionOperators:
         return DiffusionOperators(*(t.to(*args, **kwargs) for t in (self.mass, self.evals, self.evecs, self.gradX, self.gradY, self.frames)))
 
 
-def _to_torch_sparse(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n: int, dtype: torch.dtype, device) -> torch.Tensor:
+def gradient_arrays(verts: np.ndarray, faces: np.ndarray | None, *, k_neighbors: int = 30) -> dict[str, np.ndarray]:
+    """Frames and gradient operators of a shape as arrays (what the cache stores).
+
+    Returns:
+        ``frames`` ``[n, 3, 3]`` (:func:`tangent_frames`) and the shared COO pattern ``rows``,
+        ``cols`` ``[e]`` with the values ``vals_x``, ``vals_y`` ``[e]`` of ``gradX``, ``gradY``
+        (:func:`gradient_operators`, units 1/length).
+    """
+    frames = tangent_frames(verts, faces)
+    gx, gy = gradient_operators(verts, faces, frames, k_neighbors=k_neighbors)
+    # Both are built from the same (row, col) list, so they share one CSR pattern: store it once.
+    if not (np.array_equal(gx.indptr, gy.indptr) and np.array_equal(gx.indices, gy.indices)):
+        raise RuntimeError("gradX and gradY sparsity patterns differ")  # cannot happen: same (row, col) input
+    rows = np.repeat(np.arange(verts.shape[0], dtype=np.int64), np.diff(gx.indptr))
+    return {"rows": rows, "cols": gx.indices.astype(np.int64), "vals_x": gx.data, "vals_y": gy.data, "frames": frames}
+
+
+def to_torch_sparse(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n: int, dtype: torch.dtype,
+                    device: torch.device | str | None = None) -> torch.Tensor:
+    """A sparse CSR tensor ``[n, n]`` from COO arrays (duplicates summed)."""
     m = sp.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()
     m.sort_indices()
     with warnings.catch_warnings():  # "sparse CSR support is in beta"
@@ -228,61 +243,3 @@ def _to_torch_sparse(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n: in
             size=(n, n),
             device=device,
         )
-
-
-def diffusion_operators(
-    shape: Shape,
-    k_eig: int = 128,
-    cache: bool = True,
-    cache_dir: str | os.PathLike | None = None,
-    *,
-    laplacian: str = "cotan",
-    k_neighbors: int = 30,
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str | None = None,
-) -> DiffusionOperators:
-    """Spectral basis, tangent frames and gradient operators of ``shape`` for DiffusionNet.
-
-    The basis comes from :func:`torchfmap.spectral.compute_basis` (cached there); frames and the
-    gradient operators are cached here under their own key (as COO row/col/value arrays).
-    Nothing is rescaled: normalise the shape first (e.g. ``shape.normalized()``) if the network
-    should see unit-area geometry.
-
-    Args:
-        shape: mesh or point cloud.
-        k_eig: number of eigenpairs (``k_eig ≤ n − 1``).
-        cache, cache_dir: use the disk cache (:mod:`torchfmap.cache`) and its directory.
-        laplacian: ``"cotan"`` or ``"robust"`` (point clouds always use ``"robust"``).
-        k_neighbors: gradient stencil size for point clouds.
-        dtype, device: of the returned tensors (computed in float64).
-
-    Returns:
-        :class:`DiffusionOperators` with ``mass`` ``[n]``, ``evals`` ``[k]``, ``evecs`` ``[n, k]``,
-        ``gradX``/``gradY`` sparse CSR ``[n, n]`` and ``frames`` ``[n, 3, 3]``.
-    """
-    basis = compute_basis(shape, k_eig, laplacian=laplacian, dtype=dtype, device=device, cache=cache, cache_dir=cache_dir)
-    params = {"k_neighbors": k_neighbors if shape.faces is None else None, "version": _GRAD_VERSION}
-    key = cache_key("gradops", shape.verts, shape.faces, params)
-    entry = load_entry(key, cache_dir) if cache else None
-    if entry is None:
-        frames = tangent_frames(shape.verts, shape.faces)
-        gx, gy = gradient_operators(shape.verts, shape.faces, frames, k_neighbors=k_neighbors)
-        # Both are built from the same (row, col) list, so they share one CSR pattern: store it once.
-        rows = np.repeat(np.arange(shape.n_verts, dtype=np.int64), np.diff(gx.indptr))
-        cols = gx.indices.astype(np.int64)
-        if not (np.array_equal(gx.indptr, gy.indptr) and np.array_equal(gx.indices, gy.indices)):
-            raise RuntimeError("gradX and gradY sparsity patterns differ")  # cannot happen: same (row, col) input
-        vx, vy = gx.data, gy.data
-        entry = {"rows": rows, "cols": cols, "vals_x": vx, "vals_y": vy, "frames": frames}
-        if cache:
-            save_entry(key, entry, cache_dir)
-    n = shape.n_verts
-    to = dict(dtype=dtype, device=device)
-    return DiffusionOperators(
-        mass=basis.mass,
-        evals=basis.evals,
-        evecs=basis.evecs,
-        gradX=_to_torch_sparse(entry["rows"], entry["cols"], entry["vals_x"], n, dtype, device),
-        gradY=_to_torch_sparse(entry["rows"], entry["cols"], entry["vals_y"], n, dtype, device),
-        frames=torch.as_tensor(entry["frames"], **to),
-    )

@@ -5,12 +5,23 @@ cotangent Laplacian), ``M`` the mass; the generalized problem is ``W φ = λ M �
 """
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 import scipy.sparse as sp
 
-from .shape import Shape, ShapeError
+from .errors import ShapeError
 
 __all__ = ["cotan_stiffness", "mass_matrix", "laplacian_and_mass", "face_areas"]
+
+
+class ShapeLike(Protocol):
+    verts: np.ndarray
+    faces: np.ndarray | None
+
+
+def _label(shape: ShapeLike) -> str:
+    return getattr(shape, "path", None) or getattr(shape, "name", None) or "shape"
 
 
 def face_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -67,11 +78,13 @@ def mass_matrix(verts: np.ndarray, faces: np.ndarray, kind: str = "lumped") -> s
 
 
 def laplacian_and_mass(
-    shape: Shape, *, laplacian: str = "cotan", mass: str = "lumped", n_neighbors: int = 30
+    shape: "ShapeLike", *, laplacian: str = "cotan", mass: str = "lumped", n_neighbors: int = 30
 ) -> tuple[sp.csr_matrix, np.ndarray | sp.csr_matrix]:
     """Stiffness ``W`` ``[n, n]`` and mass (``[n]`` lumped or ``[n, n]`` FEM) of a shape.
 
     Args:
+        shape: anything with ``verts`` ``[n, 3]`` and ``faces`` ``[m, 3]`` or ``None`` (a
+            :class:`~torchfmap.Shape`).
         laplacian: ``"cotan"`` (meshes) or ``"robust"`` (Sharp & Crane 2020 tufted Laplacian, for
             point clouds and non-manifold meshes; needs the ``robust_laplacian`` package). Point
             clouds always use ``"robust"``.
@@ -83,7 +96,7 @@ def laplacian_and_mass(
             import robust_laplacian
         except ImportError:  # pragma: no cover - depends on the environment
             raise ShapeError(
-                f"{shape._label()}: point clouds and laplacian='robust' need the robust_laplacian package "
+                f"{_label(shape)}: point clouds and laplacian='robust' need the robust_laplacian package "
                 "(pip install 'torchfmap[robust]')"
             ) from None
         if mass != "lumped":

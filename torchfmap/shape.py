@@ -13,14 +13,13 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from .errors import ShapeError
+from .operators import laplacian_and_mass
+
 __all__ = ["Shape", "ShapeError", "load_shape", "save_shape", "validate_shape"]
 
 MESH_SUFFIXES = {".off", ".ply", ".obj", ".stl"}
 CLOUD_SUFFIXES = {".xyz", ".txt", ".pts"}
-
-
-class ShapeError(ValueError):
-    """A shape file or array that cannot be used; the message names the file and the problem."""
 
 
 @dataclass
@@ -67,8 +66,6 @@ class Shape:
     def area(self) -> float:
         """Total surface area (units²); for a point cloud, the area of its robust Laplacian mass."""
         if self.faces is None:
-            from .operators import laplacian_and_mass
-
             return float(laplacian_and_mass(self)[1].sum())
         return float(self.face_areas().sum())
 
@@ -164,8 +161,6 @@ def validate_shape(shape: Shape, *, allow_components: bool = False, allow_bounda
 def load_shape(
     path: str | os.PathLike,
     *,
-    normalize_area: bool = False,
-    center: bool = False,
     validate: bool = True,
     allow_components: bool = False,
 ) -> Shape:
@@ -173,13 +168,12 @@ def load_shape(
 
     Args:
         path: the file.
-        normalize_area: scale to unit total surface area.
-        center: translate the area-weighted centroid to the origin.
         validate: run :func:`validate_shape` (raise :class:`ShapeError` on bad input).
         allow_components: accept several connected components (with a warning).
 
     Returns:
-        A :class:`Shape` with vertices in the file's order (no merging, no reordering).
+        A :class:`Shape` with vertices in the file's order (no merging, no reordering), as
+        the file has it: :class:`~torchfmap.PreparedShape` centres and scales it.
     """
     p = Path(path)
     if not p.exists():
@@ -193,6 +187,8 @@ def load_shape(
         except Exception as exc:  # noqa: BLE001 - any parse failure is the same user error
             raise ShapeError(f"{p}: unreadable point cloud ({exc})") from None
         faces = None
+    elif suffix == ".off" and (plain := _read_plain_off(p)) is not None:
+        verts, faces = plain
     elif suffix in MESH_SUFFIXES:
         if p.stat().st_size == 0:
             raise ShapeError(f"{p}: empty file")
@@ -221,9 +217,33 @@ def load_shape(
     shape = Shape(verts, faces, name=p.stem, path=str(p))
     if validate:
         validate_shape(shape, allow_components=allow_components)
-    if normalize_area or center:
-        shape = shape.normalized(area=normalize_area, center=center)
     return shape
+
+
+def _read_plain_off(path: Path) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """``(verts, faces)`` of an OFF file of the plain kind (``OFF`` line, counts, xyz rows,
+    triangle rows, no comments or colours), or ``None`` for any other, which trimesh then reads.
+
+    Parsing the numbers in one call takes 10 ms for a 5k-vertex mesh where trimesh takes 0.6 s,
+    and spares the command line the import of trimesh (0.6 s more).
+    """
+    data = path.read_bytes()
+    head, _, body = data.partition(b"\n")
+    if head.strip() != b"OFF" or b"#" in data:
+        return None
+    counts = body.split(maxsplit=3)
+    try:
+        nv, nf = int(counts[0]), int(counts[1])
+        values = np.fromstring(counts[3], dtype=np.float64, sep=" ") if len(counts) > 3 else np.zeros(0)
+    except (ValueError, IndexError):
+        return None
+    if nv <= 0 or values.size != 3 * nv + 4 * nf:
+        return None
+    verts = values[: 3 * nv].reshape(nv, 3)
+    rows = values[3 * nv :].reshape(nf, 4)
+    if nf and not np.all(rows[:, 0] == 3):
+        return None
+    return verts, (rows[:, 1:].astype(np.int64) if nf else None)
 
 
 def save_shape(shape: Shape, path: str | os.PathLike) -> None:

@@ -162,7 +162,6 @@ class ShapeDataset:
         same_connectivity: without a ``corr_dir`` folder, give every shape the identity
             correspondence ``arange(n)`` (all shapes must then have the same vertex count).
         require_corr: if ``False``, shapes without ground truth get ``corr=None`` instead of an error.
-        normalize_area, center: passed to :func:`~torchfmap.shape.load_shape`.
         validate: run :func:`~torchfmap.shape.validate_shape` on every loaded mesh.
         cache: keep loaded items in memory.
         shape_dir, corr_dir: sub-folder names (``"off"``, ``"corres"``).
@@ -179,8 +178,6 @@ class ShapeDataset:
         *,
         same_connectivity: bool = False,
         require_corr: bool = True,
-        normalize_area: bool = False,
-        center: bool = False,
         validate: bool = True,
         cache: bool = True,
         shape_dir: str = "off",
@@ -213,7 +210,7 @@ class ShapeDataset:
         self.files = {n: files[n] for n in self.names}
         self.same_connectivity = same_connectivity
         self.require_corr = require_corr
-        self.normalize_area, self.center, self.validate = normalize_area, center, validate
+        self.validate = validate
         self.has_corr_dir = self.corr_root.is_dir()
         if self.has_corr_dir:
             lacking = [n for n in self.names if not (self.corr_root / f"{n}.vts").exists()]
@@ -296,7 +293,7 @@ class ShapeDataset:
         if self._cache is not None and name in self._cache:
             return self._cache[name]
         shape: Shape = load_shape(
-            self.files[name], normalize_area=self.normalize_area, center=self.center, validate=self.validate
+            self.files[name], validate=self.validate
         )
         item = {"name": name, "shape": shape, "corr": self.load_corr(name, shape.n_verts)}
         if self._cache is not None:

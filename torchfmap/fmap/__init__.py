@@ -1,13 +1,13 @@
 """The classical functional-map pipeline: solve, convert, refine, transfer (see the package docstring for the map convention)."""
 from .algebra import compose, invert, shape_difference_area, shape_difference_conformal, transfer_function, transfer_labels, transfer_labels_p2p
-from .convert import adjoint_fmap_to_pointmap, fmap_to_pointmap, knn, pointmap_to_fmap, soft_pointmap
+from .convert import adjoint_fmap_to_pointmap, fmap_to_pointmap, knn, pointmap_to_fmap
 from .quality import orthogonality_error, select_pointmap
 from .refine import icp_refine, zoomout
 from .solve import descriptor_commutativity_operators, laplacian_mask, orientation_operators, solve_fmap, solve_rowwise
 
 __all__ = [
     "solve_fmap", "solve_rowwise", "laplacian_mask", "descriptor_commutativity_operators", "orientation_operators",
-    "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "pointmap_to_fmap", "knn", "soft_pointmap",
+    "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "pointmap_to_fmap", "knn",
     "icp_refine", "zoomout", "orthogonality_error", "select_pointmap",
     "compose", "invert", "transfer_function", "transfer_labels", "transfer_labels_p2p",
     "shape_difference_area", "shape_difference_conformal",

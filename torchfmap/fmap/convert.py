@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["knn", "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "pointmap_to_fmap", "soft_pointmap"]
+__all__ = ["knn", "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "pointmap_to_fmap"]
 
 
 def knn(
@@ -98,20 +98,3 @@ def pointmap_to_fmap(p2p_yx: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch
         # Normal equations: Φᵀ Φ is small (k × k) and well conditioned on a sample of a basis.
         return torch.linalg.solve(evecs_y.T @ evecs_y, evecs_y.T @ pulled)
     return evecs_y.T @ (mass_y[:, None] * pulled)
-
-
-def soft_pointmap(
-    emb_y: torch.Tensor, emb_x: torch.Tensor, tau: float = 0.07, normalize: bool = False
-) -> torch.Tensor:
-    """Dense soft map ``Π_yx`` ``[n_y, n_x]``: row-softmax of ``−‖e_y − e_x‖² / τ`` (or cosine / τ).
-
-    Args:
-        emb_y: ``[n_y, d]``, emb_x: ``[n_x, d]`` embeddings (spectral ``Φ C`` rows or features).
-        tau: temperature (units of squared embedding distance).
-        normalize: use cosine similarity of L2-normalised embeddings instead of distances.
-    """
-    if normalize:
-        logits = torch.nn.functional.normalize(emb_y, dim=-1) @ torch.nn.functional.normalize(emb_x, dim=-1).T / tau
-    else:
-        logits = -torch.cdist(emb_y, emb_x).pow(2) / tau
-    return torch.softmax(logits, dim=-1)

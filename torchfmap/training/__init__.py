@@ -1,15 +1,13 @@
 """Unsupervised training of deep functional maps with Lightning (ULRSSM-style).
 
 - :class:`PairDataModule`: shape pairs with precomputed, cached operators (``datamodule``).
-- :class:`FMapModule`: feature network + regularised functional maps + unsupervised losses (``module``).
+- :class:`FMapModule`: :class:`~torchfmap.nn.FMapNet` with its optimiser and steps (``module``).
 - :func:`fit`, :func:`load_config`: the run behind ``train.py`` (``run``).
 """
 from .callbacks import TrainingReport
-from .datamodule import PairDataModule, PairDataset, collate_pair, input_channels, input_features, wks_features
-from .module import FMapModule, build_network
+from .datamodule import PairDataModule, PairDataset, collate_pair
+from .module import FMapModule
 from .run import apply_overrides, fit, load_config
 
-__all__ = [
-    "PairDataModule", "PairDataset", "collate_pair", "input_channels", "input_features", "wks_features",
-    "FMapModule", "build_network", "TrainingReport", "fit", "load_config", "apply_overrides",
-]
+__all__ = ["PairDataModule", "PairDataset", "collate_pair", "FMapModule", "TrainingReport", "fit", "load_config",
+           "apply_overrides"]

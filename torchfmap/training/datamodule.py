@@ -4,9 +4,8 @@ A dataset is a folder in the standard layout (``off/`` + ``corres/``, see
 :mod:`torchfmap.data.datasets`) or the embedded synthetic family (``dataset: synthetic``), which is
 generated once, deterministically from its parameters, under ``cache_dir()/datasets/``.
 
-Every shape is centred and scaled to unit area (:meth:`Shape.normalized`) before anything is
-computed from it; its operators (:func:`~torchfmap.gradients.diffusion_operators`, ``k_eig``
-eigenpairs) and, when used as input, its WKS are computed once in ``prepare_data`` — in a pool of
+Every shape is a :class:`~torchfmap.prepared.PreparedShape` (centred and scaled to unit area
+once); its operators (``k_eig`` eigenpairs, gradients) and, when used as input, its WKS are computed once in ``prepare_data`` — in a pool of
 spawned worker processes when ``num_workers > 1`` — and stored in the disk cache
 (:mod:`torchfmap.cache`); shapes already prepared are skipped, so an interrupted run resumes.
 ``setup`` loads them into memory. Ground truth indexes vertices and is unaffected by the
@@ -23,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import random
 import shutil
@@ -36,120 +34,29 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from ..cache import cache_dir, cache_key, load_entry, save_entry
+from ..cache import cache_dir
 from ..data.datasets import ShapeDataset, faust_split, names_in_range
-from ..descriptors import wks
-from ..gradients import diffusion_operators
-from ..shape import Shape
+from ..features import axis_index, batch_side, input_channels, input_features, random_rotation
+from ..prepared import PreparedShape
 
-__all__ = [
-    "PairDataModule", "PairDataset", "collate_pair", "make_side", "input_features", "input_channels", "wks_features",
-    "prepare_shape", "synthetic_dataset_root", "resolve_names", "random_rotation",
-]
-
-_PREP_VERSION = 1
-_BATCHED = ("feat", "verts", "mass", "evals", "evecs")  # dense per-shape tensors that get a batch dim of 1
-INPUTS = ("xyz", "wks", "xyz+wks")
-
-
-# --------------------------------------------------------------------------------------- features
-def input_channels(kind: str, n_wks: int = 128) -> int:
-    """Number of input channels of ``kind`` (``"xyz"``, ``"wks"``, ``"xyz+wks"``)."""
-    if kind not in INPUTS:
-        raise ValueError(f"unknown input {kind!r} (expected one of {INPUTS})")
-    return {"xyz": 3, "wks": n_wks, "xyz+wks": 3 + n_wks}[kind]
-
-
-def wks_features(evals: torch.Tensor, evecs: torch.Tensor, mass: torch.Tensor, n_wks: int = 128) -> torch.Tensor:
-    """``[n, n_wks]`` WKS (float64 computation), each column scaled to unit M-norm."""
-    ev, vec, m = evals.double(), evecs.double(), mass.double()
-    d = wks(ev, vec, n_wks)
-    norm = torch.sqrt((m[:, None] * d**2).sum(0)).clamp_min(1e-30)
-    return (d / norm).to(evecs.dtype)
-
-
-def input_features(kind: str, xyz: torch.Tensor, wks_feat: torch.Tensor | None = None) -> torch.Tensor:
-    """Network input ``[n, C]`` from (possibly augmented) coordinates and precomputed WKS."""
-    if kind == "xyz":
-        return xyz
-    if wks_feat is None:
-        raise ValueError(f"input {kind!r} needs WKS features")
-    if kind == "wks":
-        return wks_feat
-    if kind == "xyz+wks":
-        return torch.cat([xyz, wks_feat.to(xyz.dtype)], -1)
-    raise ValueError(f"unknown input {kind!r} (expected one of {INPUTS})")
-
-
-def axis_rotation(angle: float, axis: int, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> torch.Tensor:
-    """The ``[3, 3]`` rotation by ``angle`` (radians) about coordinate axis ``axis`` (0–2)."""
-    c, s = math.cos(angle), math.sin(angle)
-    i, j = [ax for ax in range(3) if ax != axis]
-    R = torch.eye(3, dtype=dtype, device=device)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
-def random_rotation(mode: str, up_axis: int = 2, generator: torch.Generator | None = None) -> torch.Tensor:
-    """A random ``[3, 3]`` rotation: ``"up"`` about the up axis (uniform angle), ``"so3"`` uniform
-    over SO(3), ``"none"`` the identity."""
-    if mode in (None, "none", False):
-        return torch.eye(3, dtype=torch.float64)
-    if mode == "up":
-        return axis_rotation(float(torch.rand((), generator=generator, dtype=torch.float64)) * 2 * math.pi, up_axis)
-    if mode == "so3":
-        q = torch.randn(4, generator=generator, dtype=torch.float64)
-        q = q / q.norm()
-        w, x, y, z = q.tolist()
-        return torch.tensor([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ], dtype=torch.float64)
-    raise ValueError(f"unknown rotation augmentation {mode!r} (expected 'none', 'up' or 'so3')")
-
-
-_AXES = {"x": 0, "y": 1, "z": 2}
-
-
-def _axis(a: int | str) -> int:
-    return _AXES[a] if isinstance(a, str) else int(a)
+__all__ = ["PairDataModule", "PairDataset", "collate_pair", "prepare_shape", "synthetic_dataset_root", "resolve_names"]
 
 
 # --------------------------------------------------------------------------------- precomputation
-def _prep_key(shape: Shape, k_eig: int, n_wks: int | None) -> str:
-    return cache_key("trainprep", shape.verts, shape.faces, {"k_eig": k_eig, "n_wks": n_wks, "version": _PREP_VERSION})
-
-
-def _normalise(shape: Shape) -> tuple[Shape, np.ndarray, float]:
-    """The unit-area, centred copy of ``shape`` and the ``(center, scale)`` it was made with."""
-    norm = shape.normalized(area=True, center=True)
-    scale = math.sqrt(shape.area())
-    center = (shape.verts - norm.verts * scale).mean(0)
-    return norm, center, scale
-
-
-def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None) -> str:
-    """Compute and cache everything training needs for the shape file ``path`` (idempotent).
-
-    Loads, normalises (unit area, centred), computes the operators and (if ``n_wks``) the WKS, and
-    writes a ``trainprep`` cache entry last, which marks the shape as done. Returns the path.
-    """
+def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None) -> PreparedShape:
+    """Compute and cache everything training needs for the shape file ``path`` (idempotent):
+    ``k_eig`` eigenpairs, the gradient operators and (if ``n_wks``) the WKS input, of the
+    normalised shape (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
     from ..shape import load_shape
 
-    shape = load_shape(path)
-    norm, center, scale = _normalise(shape)
-    key = _prep_key(norm, k_eig, n_wks)
-    if load_entry(key, directory) is not None:
-        return path
+    shape = PreparedShape(load_shape(path), cache_dir=directory)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        ops = diffusion_operators(norm, k_eig, cache=True, cache_dir=directory, dtype=torch.float64)
-    entry: dict[str, np.ndarray] = {"center": np.asarray(center), "scale": np.asarray(scale)}
-    if n_wks:
-        entry["wks"] = wks_features(ops.evals, ops.evecs, ops.mass, n_wks).numpy().astype(np.float32)
-    save_entry(key, entry, directory)
-    return path
+        shape.basis_arrays(k_eig)
+        shape.gradient_arrays()
+        if n_wks:
+            shape.wks_input(n_wks, k_eig)
+    return shape
 
 
 def _pool_init() -> None:
@@ -158,7 +65,8 @@ def _pool_init() -> None:
 
 
 def _prepare_star(args: tuple) -> str:
-    return prepare_shape(*args)
+    prepare_shape(*args)
+    return args[0]
 
 
 def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None, progress: bool = True) -> None:
@@ -166,11 +74,8 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
     from ..shape import load_shape
     from tqdm.auto import tqdm
 
-    todo = []
-    for p in paths:
-        norm, _, _ = _normalise(load_shape(p, validate=False))
-        if load_entry(_prep_key(norm, k_eig, n_wks), directory) is None:
-            todo.append(p)
+    todo = [p for p in paths
+            if not PreparedShape(load_shape(p, validate=False), cache_dir=directory).in_cache(k_eig, gradients=True, wks=n_wks)]
     if not todo:
         return
     desc = f"precomputing operators (k_eig={k_eig}{', wks' if n_wks else ''})"
@@ -298,7 +203,7 @@ class PairDataset(Dataset):
         xyz = rec["verts"]
         aug = self.augment
         if aug and self.input != "wks":
-            R = random_rotation(aug.get("rotation", "none"), _axis(aug.get("up_axis", "z"))).to(xyz.dtype)
+            R = random_rotation(aug.get("rotation", "none"), axis_index(aug.get("up_axis", "z"))).to(xyz.dtype)
             s = float(aug.get("scale", 0.0) or 0.0)
             factor = 1.0 + s * (2 * float(torch.rand(())) - 1) if s else 1.0
             xyz = (xyz @ R.T) * factor
@@ -326,26 +231,12 @@ class PairDataset(Dataset):
         return {"x": self._side(a), "y": self._side(b)}
 
 
-def _batch_side(side: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: (v.unsqueeze(0) if k in _BATCHED else v) for k, v in side.items()}
-
-
-def make_side(shape: Shape, ops, input: str = "xyz", n_wks: int = 128, batched: bool = True, name: str | None = None) -> dict[str, Any]:
-    """A side dict (as items hold it) for an already normalised ``shape`` and its
-    :class:`~torchfmap.gradients.DiffusionOperators` ``ops``; batched (``[1, …]``) by default."""
-    xyz = torch.as_tensor(shape.verts, dtype=ops.evecs.dtype, device=ops.evecs.device)
-    w = wks_features(ops.evals, ops.evecs, ops.mass, n_wks) if "wks" in input else None
-    side = {"name": name or shape.name, "feat": input_features(input, xyz, w), "verts": xyz, "mass": ops.mass,
-            "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY}
-    return _batch_side(side) if batched else side
-
-
 def collate_pair(items: Sequence[dict]) -> dict[str, Any]:
     """Batch of one pair: dense per-vertex tensors get a leading dimension of 1; sparse operators,
     faces, ground truth and names are passed through as they are (batch size must be 1)."""
     if len(items) != 1:
         raise ValueError(f"pairs are batched one at a time (batch_size=1), got {len(items)}")
-    return {side: _batch_side(v) for side, v in items[0].items()}
+    return {side: batch_side(v) for side, v in items[0].items()}
 
 
 class PairDataModule(L.LightningDataModule):
@@ -467,24 +358,20 @@ class PairDataModule(L.LightningDataModule):
     def _load(self, ds: ShapeDataset, name: str) -> dict[str, Any]:
         """One prepared shape as tensors (computing what the cache lacks)."""
         item = ds[name]
-        norm, center, scale = _normalise(item["shape"])
+        shape = PreparedShape(item["shape"])
         n_wks = self.n_wks if self.uses_wks else None
-        entry = load_entry(_prep_key(norm, self.k_eig, n_wks))
-        if entry is None:  # not prepared (e.g. prepare_data skipped): do it now
-            prepare_shape(str(ds.files[name]), self.k_eig, n_wks)
-            entry = load_entry(_prep_key(norm, self.k_eig, n_wks))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            ops = diffusion_operators(norm, self.k_eig, dtype=self.dtype)
+            ops = shape.diffusion_operators(self.k_eig, dtype=self.dtype)
         rec = {
-            "verts": torch.as_tensor(norm.verts, dtype=self.dtype),
-            "faces": torch.as_tensor(norm.faces),
+            "verts": torch.as_tensor(shape.verts, dtype=self.dtype),
+            "faces": torch.as_tensor(shape.faces),
             "mass": ops.mass, "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY,
             "corr": None if item["corr"] is None else torch.as_tensor(item["corr"], dtype=torch.int64),
-            "norm_center": torch.as_tensor(center), "norm_scale": float(scale),
+            "norm_center": torch.as_tensor(shape.center), "norm_scale": float(shape.scale),
         }
         if n_wks:
-            rec["wks"] = torch.as_tensor(entry["wks"], dtype=self.dtype)
+            rec["wks"] = shape.wks_input(n_wks, self.k_eig).to(self.dtype)
         return rec
 
     def val_rows(self) -> np.ndarray | None:

@@ -25,7 +25,7 @@ import yaml
 __all__ = ["load_config", "apply_overrides", "build", "fit", "main", "DEFAULT_CONFIG"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CONFIG = REPO_ROOT / "configs" / "default.yaml"
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "default.yaml"  # shipped in the package
 
 _TRAINER_DEFAULTS: dict[str, Any] = {
     "max_steps": 1000,

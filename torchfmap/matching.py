@@ -1,0 +1,335 @@
+"""One matcher for every path: features, then the solve, then refinement, then selection.
+
+    import torchfmap as tfm
+    res = tfm.match("a.off", "b.off")                          # classical: WKS → solve (k=20) → ZoomOut 20→100
+    res = tfm.match("a.off", "b.off", model="pretrained")      # learned: network → regularised solve → ZoomOut
+    res.p2p_s2t                                                # [n_source] target vertex of each source vertex
+    res.fmap_t2s                                               # C: target coefficients → source coefficients
+
+Stages:
+
+1. **features**: spectral descriptors of each prepared shape (classical), or the per-vertex
+   features of a network (a model);
+2. **solve**: the descriptor + Laplacian + operator energies (:func:`~torchfmap.fmap.solve_fmap`),
+   or the model's regularised closed-form map; test-time orientations add candidates;
+3. **refine**: ZoomOut, ICP or nothing, for each candidate;
+4. **select**: among several candidates, the point map closest to an isometry (smallest
+   ``‖CᵀC − I‖``, :func:`~torchfmap.fmap.select_pointmap`).
+
+Inside, X = target and Y = source, so the package convention (``C_xy = Φ_y⁺ Π_yx Φ_x``) gives the
+point map of each source vertex and the map of target coefficients to source coefficients.
+Options that do not apply to the chosen path are refused, never dropped.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from .defaults import CLASSICAL_DEFAULTS, MODEL_DEFAULTS, REFINE_DEFAULTS
+from .features import axis_index, network_side, rotate_input
+from .fmap.convert import adjoint_fmap_to_pointmap
+from .fmap.quality import orthogonality_error, select_pointmap
+from .fmap.refine import icp_refine, zoomout
+from .fmap.solve import descriptor_commutativity_operators, solve_fmap
+from .learned import load_model, zoomout_size
+from .prepared import PreparedShape, ensure_bases, prepare
+from .sampling import farthest_point_sampling
+
+__all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICAL_DEFAULTS", "MODEL_DEFAULTS"]
+
+
+
+@dataclass
+class MatchResult:
+    """What :func:`match` returns.
+
+    Attributes:
+        p2p_s2t: ``[n_source]`` int64, for each source vertex its target vertex (0-based).
+        fmap_t2s: ``C`` ``[k, k]`` (float, on the CPU): spectral coefficients of a function on the
+            target (in the target's unit-area eigenbasis) to those of its pull-back on the source,
+            ``a_source = C a_target``; it is ``Φ_s⁺ Π Φ_t`` of the point map after refinement.
+        method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept).
+        timings: seconds per stage.
+        scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared.
+    """
+
+    p2p_s2t: np.ndarray
+    fmap_t2s: torch.Tensor
+    method: str = "classical"
+    timings: dict[str, float] = field(default_factory=dict)
+    scores: dict[str, float] = field(default_factory=dict)
+
+
+class _Timer:
+    def __init__(self, verbose: bool) -> None:
+        self.timings: dict[str, float] = {}
+        self.verbose = verbose
+        self.t = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + now - self.t
+        if self.verbose:
+            print(f"  {name:<12s} {now - self.t:7.3f} s")
+        self.t = now
+
+
+def _options(model: Any, given: dict[str, Any]) -> dict[str, Any]:
+    """The options in force, after refusing those that do not apply to the chosen path."""
+    path = "classical" if model is None else "model"
+    wrong = CLASSICAL_DEFAULTS if model is not None else MODEL_DEFAULTS
+    for name, value in given.items():
+        if name in wrong and value is not None:
+            raise ValueError(f"option {name} applies to the {'classical pipeline' if model is not None else 'learned path'}"
+                             f" only, not to {'a model' if model is not None else 'the classical pipeline (no model given)'}")
+    opts = {**(CLASSICAL_DEFAULTS if model is None else MODEL_DEFAULTS), **REFINE_DEFAULTS[path],
+            "refine": "zoomout", "zoomout_samples": 1500, "icp_iters": None}
+    opts.update({k: v for k, v in given.items() if v is not None and k not in wrong})
+    if opts["refine"] not in ("zoomout", "icp", "none"):
+        raise ValueError(f"unknown refinement {opts['refine']!r} (expected 'zoomout', 'icp' or 'none')")
+    if opts["refine"] != "icp" and given.get("icp_iters") is not None:
+        raise ValueError("option icp_iters applies to refine='icp' only")
+    if opts["refine"] != "zoomout":
+        for name in ("k_final", "step"):
+            if given.get(name) is not None:
+                raise ValueError(f"option {name} applies to refine='zoomout' only")
+    opts["icp_iters"] = 10 if opts["icp_iters"] is None else opts["icp_iters"]
+    if int(opts["step"]) < 1:
+        raise ValueError(f"step must be at least 1, got {opts['step']}")
+    return opts
+
+
+def match(source: Any, target: Any, model: Any = None, *, descriptors: str | None = None, n_descr: int | None = None,
+          descr_step: int | None = None, k_init: int | None = None, w_desc: float | None = None,
+          w_lap: float | None = None, w_dcomm: float | None = None, w_orient: float | None = None,
+          mask: str | None = None, k: int | None = None, finetune_steps: int | None = None,
+          finetune_lr: float | None = None, rotations: int | None = None, up_axis: int | str | None = None,
+          with_classical: bool | None = None, refine: str | None = None, k_final: int | str | None = None,
+          step: int | None = None, zoomout_samples: int | None = 1500, icp_iters: int | None = None,
+          cache: bool = True, verbose: bool = False) -> MatchResult:
+    """Match ``source`` to ``target``: for each source vertex, its target vertex.
+
+    Args:
+        source, target: :class:`~torchfmap.Shape`, :class:`~torchfmap.prepared.PreparedShape` or
+            a file path. Shapes are prepared (centred, unit area) once; pass prepared shapes to
+            share their bases, descriptors and operators between calls.
+        model: ``None`` for the classical pipeline, or a learned model: ``"pretrained"``, a
+            checkpoint path, or a :class:`~torchfmap.nn.FMapNet` (see :func:`~torchfmap.load_model`).
+
+    Classical options (refused with a model): descriptors (``"wks"``, ``"hks"``, ``"wks+hks"``),
+    n_descr, descr_step (energies and the stride kept), k_init (size of the solved map), w_desc,
+    w_lap, w_dcomm, w_orient (weights of descriptor preservation, Laplacian commutativity with
+    ``mask`` ``"resolvent"``/``"difference"``, descriptor commutativity, orientation preservation,
+    Ren et al. 2018), defaults in :data:`CLASSICAL_DEFAULTS`.
+
+    Model options (refused without one): k (map size, default the model's), finetune_steps,
+    finetune_lr (per-pair Adam steps of the unsupervised loss, on a copy), rotations (test-time
+    search over ``rotations`` orientations of each shape about ``up_axis``, for xyz-input
+    models; default axis: the one the model was trained with), with_classical (also run the
+    classical pipeline and keep the map closer to an isometry).
+
+    Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
+    100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for a model), step (100 → 5
+    classical, 1 for a model), zoomout_samples (farthest-point samples per shape for the
+    intermediate ZoomOut iterations; ``None``: all vertices), icp_iters.
+
+    cache: use the disk cache for bases and operators; verbose: print each stage and its time.
+
+    Returns:
+        :class:`MatchResult`.
+    """
+    given = dict(descriptors=descriptors, n_descr=n_descr, descr_step=descr_step, k_init=k_init, w_desc=w_desc,
+                 w_lap=w_lap, w_dcomm=w_dcomm, w_orient=w_orient, mask=mask, k=k, finetune_steps=finetune_steps,
+                 finetune_lr=finetune_lr, rotations=rotations, up_axis=up_axis, with_classical=with_classical,
+                 refine=refine, k_final=k_final, step=step, zoomout_samples=zoomout_samples, icp_iters=icp_iters)
+    o = _options(model, given)
+    tick = _Timer(verbose)
+    # X = target, Y = source: p2p_yx is then "for each source vertex, its target vertex".
+    X, Y = prepare(target, cache=cache), prepare(source, cache=cache)
+    tick("prepare")
+    if model is None:
+        C, p2p = _classical(X, Y, o, tick)
+        return MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "classical", tick.timings)
+    return _learned(X, Y, load_model(model), o, tick)
+
+
+def _classical_sizes(o: dict[str, Any]) -> tuple[int, int]:
+    """``(k_init, k_basis)``: the solved map's size and the basis the classical path needs."""
+    k_init = int(o["k_init"])
+    if k_init < 1:
+        raise ValueError(f"k_init must be at least 1, got {k_init}")
+    if o["refine"] == "zoomout":
+        if int(o["k_final"]) < k_init:
+            raise ValueError(f"k_final ({o['k_final']}) must be at least k_init ({k_init})")
+    if o["w_dcomm"] > 0 or o["w_orient"] > 0:
+        # The operator terms make solve_fmap build dense k_init² × k_init² systems (a few at once):
+        # refuse sizes that cannot fit in memory instead of being killed by the OS.
+        need, phys = 4 * 8 * k_init**4, _physical_memory()
+        if phys is not None and need > 0.8 * phys:
+            raise ValueError(f"k_init {k_init} needs about {need / 2**30:.0f} GiB for the dense solve of the "
+                             f"commutativity/orientation terms but this machine has {phys / 2**30:.0f} GiB; use a "
+                             "smaller k_init (typically 20-60, ZoomOut grows the map) or w_dcomm = w_orient = 0")
+    return k_init, (int(o["k_final"]) if o["refine"] == "zoomout" else k_init)
+
+
+def _physical_memory() -> int | None:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _check_sizes(k: int, what: str, *shapes: PreparedShape) -> None:
+    for s in shapes:
+        s.check_k(k, what)
+
+
+def _sample_sets(X: PreparedShape, Y: PreparedShape, n: int | None, device=None):
+    """``(idx_x, idx_y)`` farthest-point samples of ``n`` vertices for sampled ZoomOut, or ``None``."""
+    if n is None or n >= min(X.n_verts, Y.n_verts):
+        return None
+    return tuple(torch.as_tensor(farthest_point_sampling(s.verts, n), device=device) for s in (X, Y))
+
+
+def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Timer):
+    """``(C [k, k], p2p [n_y])`` of the classical pipeline (float64)."""
+    k_init, k_basis = _classical_sizes(o)
+    _check_sizes(k_basis, "k_final" if k_basis > k_init else "k_init", X, Y)
+    ensure_bases([X, Y], k_basis)
+    tick("bases")
+    bx0, by0 = X.basis(k_init), Y.basis(k_init)
+    spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), k_basis)
+    dx, dy = X.descriptors(*spec), Y.descriptors(*spec)
+    ax, ay = bx0.project(dx), by0.project(dy)
+    dcomm = orient = None
+    if o["w_dcomm"] > 0:
+        dcomm = (descriptor_commutativity_operators(dx, bx0.evecs, bx0.mass),
+                 descriptor_commutativity_operators(dy, by0.evecs, by0.mass))
+    if o["w_orient"] > 0 and X.faces is not None and Y.faces is not None:  # point clouds: no orientation term
+        orient = (X.orientation_operators(*spec, k_init), Y.orientation_operators(*spec, k_init))
+    tick("descriptors")
+    C = solve_fmap(ax, ay, bx0.evals, by0.evals, w_desc=o["w_desc"], w_lap=o["w_lap"], mask=o["mask"],
+                   w_dcomm=o["w_dcomm"], dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient)
+    tick("solve")
+    if o["refine"] == "zoomout":
+        bx, by = X.basis(k_basis), Y.basis(k_basis)
+        C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_basis, int(o["step"]),
+                         samples=_sample_sets(X, Y, o["zoomout_samples"]), return_p2p=True)
+    elif o["refine"] == "icp":
+        C = icp_refine(C, bx0.evecs, by0.evecs, int(o["icp_iters"]))
+        p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
+    else:
+        # The adjoint conversion is far more accurate for the non-orthogonal maps of a descriptor
+        # solve (3.5 vs 13 on FAUST_r 000→004).
+        p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
+    tick("refine")
+    return C, p2p
+
+
+def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: _Timer) -> MatchResult:
+    cfg = net.config
+    k, k_eig = int(cfg["k"] if o["k"] is None else o["k"]), int(cfg["k_eig"])
+    if not 1 <= k <= k_eig:
+        raise ValueError(f"k={k} must lie in [1, the model's k_eig={k_eig}]")
+    zoom = None
+    if o["refine"] == "zoomout":
+        zoom = zoomout_size(k) if o["k_final"] == "auto" else int(o["k_final"])
+        if zoom <= k:
+            raise ValueError(f"ZoomOut to {zoom} would not grow the network's map of size k={k}")
+    rotations = int(o["rotations"])
+    if rotations < 1 or (rotations > 1 and zoom is None):
+        raise ValueError(f"rotations={rotations}: needs rotations >= 1, and rotations > 1 needs ZoomOut refinement "
+                         "(the candidate orientations are compared after ZoomOut)")
+    k_classical = CLASSICAL_DEFAULTS["k_init"], REFINE_DEFAULTS["classical"]["k_final"]
+    k_all = max(k_eig, zoom or 0, max(k_classical) if o["with_classical"] else 0)
+    _check_sizes(k_all, "k_final" if k_all == zoom else "k_eig", X, Y)
+    ensure_bases([X, Y], k_all)  # every size this match needs, solved once
+    tick("bases")
+    param = next(net.parameters())
+    dtype, device = param.dtype, param.device
+    x, y = (network_side(s, cfg["input"], cfg["n_wks"], k_eig, dtype=dtype, device=device) for s in (X, Y))
+    tick("operators")
+    if o["finetune_steps"] > 0:
+        net = _finetuned(net, x, y, int(o["finetune_steps"]), o["finetune_lr"])
+        tick("finetune")
+    with torch.no_grad():
+        fx, fy = net.features(x), net.features(y)
+        tick("features")
+        C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
+        candidates = [C]
+        if rotations > 1 and cfg["input"] != "wks":
+            axis = axis_index(cfg["up_axis"] if o["up_axis"] is None else o["up_axis"])
+            candidates = _rotation_candidates(net, x, y, fx, fy, C, k, rotations, axis)
+    tick("fmap" if len(candidates) == 1 else "rotations")
+    if zoom is not None:
+        bx, by = X.basis(zoom, dtype=dtype, device=device), Y.basis(zoom, dtype=dtype, device=device)
+        samples = _sample_sets(X, Y, o["zoomout_samples"], device=device)
+        refined = [zoomout(c, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
+                           return_p2p=True) for c in candidates]
+        best = 0 if len(refined) == 1 else select_pointmap([p for _, p in refined], bx.evecs, by.evecs, by.mass)[0]
+        C, p2p = refined[best]
+    else:
+        p2p = adjoint_fmap_to_pointmap(C, x["evecs"][0, :, :k], y["evecs"][0, :, :k])
+    tick("refine" if zoom is not None else "pointmap")
+    result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "model", tick.timings)
+    if o["with_classical"]:
+        defaults = {**CLASSICAL_DEFAULTS, **REFINE_DEFAULTS["classical"], "refine": "zoomout",
+                    "zoomout_samples": o["zoomout_samples"]}
+        C_c, p2p_c = _classical(X, Y, defaults, tick)
+        k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
+        bx, by = X.basis(k_s), Y.basis(k_s)
+        best, vals = select_pointmap([torch.as_tensor(result.p2p_s2t), p2p_c.cpu()], bx.evecs, by.evecs, by.mass)
+        result.scores = {"model": vals[0], "classical": vals[1]}
+        if best == 1:
+            result.p2p_s2t, result.fmap_t2s, result.method = p2p_c.cpu().numpy(), C_c.detach().cpu(), "classical"
+        tick("classical")
+    return result
+
+
+def _finetuned(net: torch.nn.Module, x: dict, y: dict, steps: int, lr: float | None) -> torch.nn.Module:
+    """A copy of ``net`` after ``steps`` Adam steps of its unsupervised loss on this pair."""
+    net = copy.deepcopy(net)
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=float(lr if lr is not None else 1e-3))
+    for _ in range(steps):
+        loss, _ = net.compute_loss({"x": x, "y": y})
+        if not torch.isfinite(loss):
+            break
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return net.eval()
+
+
+def _rotation_candidates(net, x, y, fx, fy, C, k: int, rotations: int, axis: int, keep: int = 2) -> list[torch.Tensor]:
+    """The unrotated ``C`` and the ``keep`` best-scoring maps with one shape rotated."""
+    phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
+    scored = []
+    for which in ("x", "y"):
+        for i in range(1, rotations):
+            angle = 2 * math.pi * i / rotations
+            cx = net.features(rotate_input(x, angle, axis)) if which == "x" else fx
+            cy = net.features(rotate_input(y, angle, axis)) if which == "y" else fy
+            Cr = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
+            scored.append((orthogonality_error(adjoint_fmap_to_pointmap(Cr, phi_x, phi_y), phi_x, phi_y, mass_y), Cr))
+    scored.sort(key=lambda sc: sc[0])
+    return [C] + [Cr for _, Cr in scored[:keep]]
+
+
+def match_shapes(source: Any, target: Any, **options: Any) -> MatchResult:
+    """The classical preset of :func:`match` (no model)."""
+    return match(source, target, None, **options)
+
+
+def match_with_model(source: Any, target: Any, model: Any, **options: Any) -> MatchResult:
+    """The learned preset of :func:`match`: ``model`` is required."""
+    if model is None:
+        raise ValueError("match_with_model needs a model ('pretrained', a checkpoint path or an FMapNet)")
+    return match(source, target, model, **options)

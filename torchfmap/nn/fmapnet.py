@@ -1,0 +1,150 @@
+"""The learned method as one ``nn.Module``: a feature network, the regularised functional-map head
+and the unsupervised loss (ULRSSM-style, Cao et al. 2023), without any training machinery.
+
+Per pair (X, Y): the network gives features ``F_x``, ``F_y``; their spectral coefficients on the
+first ``k`` eigenfunctions give the regularised maps ``C_xy`` ``[k, k]`` and ``C_yx`` in closed form
+(:func:`~torchfmap.nn.functional.regularized_fmap_pair`); the loss is
+
+    w_bij ‖C_yx C_xy − I‖² (both ways) + w_orth (‖C_xyᵀ C_xy − I‖² + ‖C_yxᵀ C_yx − I‖²)
+    + w_lap ‖C Λ − Λ C‖² (both) + w_couple (‖C_xy − Φ_y⁺ Π_yx Φ_x‖² + ‖C_yx − Φ_x⁺ Π_xy Φ_y‖²)
+
+with ``Π`` the soft point maps of the (cosine-similarity, temperature ``tau``) features, optionally
+estimated on ``n_soft`` random vertices of each shape (mass rescaled to the total area), which
+makes the coupling term ``O(n_soft²)`` instead of ``O(n²)``.
+
+Inference loads it from a checkpoint with :meth:`FMapNet.from_checkpoint` (no Lightning import);
+training wraps it in :class:`torchfmap.training.FMapModule`, which adds the optimiser and the
+Lightning hooks and keeps the same parameter names, so the checkpoints are the same files.
+"""
+from __future__ import annotations
+
+import inspect
+import os
+from typing import Any, Mapping
+
+import torch
+
+from ..features import input_channels
+from .functional import regularized_fmap, regularized_fmap_pair, soft_fmap, spectral_projection
+from .losses import FMapLoss
+from .networks import DiffusionNet, PointMLP
+
+__all__ = ["FMapNet", "build_network"]
+
+
+def build_network(network: str, in_channels: int, out_channels: int, width: int, n_blocks: int, dropout: bool,
+                  n_layers: int) -> torch.nn.Module:
+    """``"diffusionnet"`` (:class:`DiffusionNet`) or ``"mlp"`` (:class:`PointMLP`)."""
+    if network == "diffusionnet":
+        return DiffusionNet(in_channels, out_channels, width=width, n_blocks=n_blocks, dropout=dropout)
+    if network in ("mlp", "pointmlp"):
+        return PointMLP(in_channels, out_channels, width=width, n_layers=n_layers)
+    raise ValueError(f"unknown network {network!r} (expected 'diffusionnet' or 'mlp')")
+
+
+def _full_precision(t: torch.Tensor):
+    """Autocast off for the spectral heads. Mixed precision (``trainer.precision: bf16-mixed``)
+    is meant for the network's matmuls; bf16 spectral coefficients (8 mantissa bits) would make the
+    k × k regularised systems and the soft maps' n² logits inaccurate."""
+    return torch.autocast(t.device.type, enabled=False)
+
+
+class FMapNet(torch.nn.Module):
+    """Feature network + regularised functional maps + unsupervised loss.
+
+    Args:
+        input: network input, ``"xyz"``, ``"wks"`` or ``"xyz+wks"`` (see
+            :func:`torchfmap.features.network_side`). n_wks: WKS energies.
+        k_eig: eigenpairs the network diffuses with (and the data must provide).
+        network: ``"diffusionnet"`` or ``"mlp"``; width, n_blocks, dropout (DiffusionNet),
+            n_layers (MLP), out_channels: feature size.
+        k: size of the functional maps (first ``k`` eigenfunctions, ``k ≤ k_eig``).
+        lam, mask: regularisation weight and mask of the closed-form map.
+        w_bij, w_orth, w_lap, w_couple: loss weights (0 skips a term).
+        tau: temperature of the soft maps; n_soft: vertices sampled per shape for the coupling
+            term (``None``/0: all); soft_chunk: rows per chunk of the soft map.
+        up_axis: the data's up axis (``"x"``, ``"y"``, ``"z"``): the axis about which test-time
+            orientation search turns xyz input (:func:`torchfmap.match`, ``rotations``).
+    """
+
+    def __init__(self, input: str = "xyz", n_wks: int = 128, k_eig: int = 128, network: str = "diffusionnet",
+                 width: int = 128, n_blocks: int = 4, out_channels: int = 256, dropout: bool = False, n_layers: int = 3,
+                 k: int = 50, lam: float = 1e-3, mask: str = "resolvent", w_bij: float = 1.0, w_orth: float = 1.0,
+                 w_lap: float = 0.0, w_couple: float = 1.0, tau: float = 0.07, n_soft: int | None = None,
+                 soft_chunk: int = 2048, up_axis: str = "z") -> None:
+        super().__init__()
+        if k > k_eig:
+            raise ValueError(f"k={k} functional-map size exceeds k_eig={k_eig} eigenpairs")
+        self.config = dict(input=input, n_wks=int(n_wks), k_eig=int(k_eig), k=int(k), lam=float(lam), mask=mask,
+                           tau=float(tau), n_soft=n_soft, soft_chunk=int(soft_chunk), up_axis=up_axis)
+        self.net = build_network(network, input_channels(input, n_wks), out_channels, width, n_blocks, dropout, n_layers)
+        self.loss_fn = FMapLoss(w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "FMapNet":
+        """The model of a checkpoint written by ``train.py`` (Lightning's format), in eval mode.
+        Only tensors and plain values are read (``weights_only``): no code from the file runs."""
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        known = set(inspect.signature(cls.__init__).parameters) - {"self"}
+        model = cls(**{k: v for k, v in dict(ckpt["hyper_parameters"]).items() if k in known})
+        model.load_state_dict(ckpt["state_dict"])
+        return model.eval()
+
+    # ----------------------------------------------------------------------------- forward parts
+    def features(self, side: Mapping[str, Any]) -> torch.Tensor:
+        """Per-vertex features ``[1, n, out_channels]`` of one batched side."""
+        return self.net(side["feat"], side["mass"], side["evals"], side["evecs"], side["gradX"], side["gradY"])
+
+    def forward(self, side: Mapping[str, Any]) -> torch.Tensor:
+        return self.features(side)
+
+    def fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, k: int | None = None,
+              both: bool = True):
+        """``(C_xy, C_yx)`` ``[1, k, k]`` (or ``C_xy`` alone with ``both=False``) from features."""
+        cfg = self.config
+        k = cfg["k"] if k is None else k
+        with _full_precision(feat_x):
+            feat_x, feat_y = feat_x.to(x["evecs"].dtype), feat_y.to(y["evecs"].dtype)
+            cx = spectral_projection(feat_x, x["evecs"][..., :k], x["mass"])
+            cy = spectral_projection(feat_y, y["evecs"][..., :k], y["mass"])
+            ex, ey = x["evals"][..., :k], y["evals"][..., :k]
+            if both:
+                return regularized_fmap_pair(cx, cy, ex, ey, cfg["lam"], cfg["mask"])
+            return regularized_fmap(cx, cy, ex, ey, cfg["lam"], cfg["mask"])
+
+    def _subsample(self, n: int, device: torch.device) -> torch.Tensor | None:
+        m = self.config["n_soft"]
+        if not m or m >= n:
+            return None
+        return torch.randperm(n, device=device)[: int(m)]
+
+    def soft_fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, k: int | None = None):
+        """``(Φ_y⁺ Π_yx Φ_x, Φ_x⁺ Π_xy Φ_y)`` ``[1, k, k]``, on ``n_soft`` sampled vertices per shape if set."""
+        cfg = self.config
+        k = cfg["k"] if k is None else k
+        sides = []
+        for feat, s in ((feat_x, x), (feat_y, y)):
+            idx = self._subsample(feat.shape[-2], feat.device)
+            ev, m = s["evecs"][..., :k], s["mass"]
+            if idx is not None:
+                total = m.sum(-1, keepdim=True)
+                feat, ev, m = feat[:, idx], ev[:, idx], m[:, idx]
+                m = m * (total / m.sum(-1, keepdim=True))  # the sample stands for the whole surface
+            sides.append((feat, ev, m))
+        (fx, ex, mx), (fy, ey, my) = sides
+        with _full_precision(fx):
+            fx, fy = fx.to(ex.dtype), fy.to(ey.dtype)
+            C_soft_xy = soft_fmap(fy, fx, ex, ey, my, cfg["tau"], chunk=cfg["soft_chunk"])
+            C_soft_yx = soft_fmap(fx, fy, ey, ex, mx, cfg["tau"], chunk=cfg["soft_chunk"])
+        return C_soft_xy, C_soft_yx
+
+    def compute_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The unsupervised loss of one pair ``{"x": side, "y": side}`` and its terms."""
+        x, y = batch["x"], batch["y"]
+        fx, fy = self.features(x), self.features(y)
+        C_xy, C_yx = self.fmaps(fx, fy, x, y)
+        soft = (None, None)
+        if self.loss_fn.weights["couple"]:
+            soft = self.soft_fmaps(fx, fy, x, y)
+        k = self.config["k"]
+        return self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft)

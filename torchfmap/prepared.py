@@ -1,0 +1,402 @@
+"""A prepared shape: normalised once, named by one cache key, everything else computed when first
+asked for and then kept.
+
+Every path of the package (the classical pipeline, the learned path, ``torchfmap precompute``,
+evaluation and the training data) works on :class:`PreparedShape`, so that a shape is centred and
+scaled once, its basis is solved once (a basis only grows: asking for 200 pairs after 128 solves
+once more, and the cache then keeps the 200), and its descriptors, DiffusionNet operators and
+orientation operators are built once.
+
+Disk entries (:mod:`torchfmap.cache`) are named ``<key>-<what>``, ``key`` hashing the normalised
+vertices, the faces and the Laplacian. This module imports torch only where it returns tensors,
+so that the bases can be solved in forked processes while torch loads
+(:func:`bases_in_background`, used by the command line).
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import math
+import os
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from .cache import cache_dir, cache_key, load_entry, save_entry
+from .eigensolver import eigsh_smallest
+from .operators import laplacian_and_mass
+from .parallel import can_fork, forked, single_threaded_blas
+from .shape import Shape, load_shape
+
+if TYPE_CHECKING:  # annotations only: torch is imported where tensors are made
+    import torch
+
+    from .gradients import DiffusionOperators
+    from .spectral import SpectralBasis
+
+__all__ = ["PreparedShape", "prepare", "ensure_bases", "bases_in_background",
+           "compute_basis", "compute_bases", "diffusion_operators"]
+
+_GRAD_VERSION = 1  # bump when the gradient construction changes (invalidates cached operators)
+Arrays = tuple[np.ndarray, np.ndarray, np.ndarray]  # evals [k], evecs [n, k], lumped mass [n]
+
+
+class PreparedShape:
+    """A shape normalised once, with its operators computed lazily and kept.
+
+    Args:
+        shape: a mesh or point cloud, as loaded.
+        normalize: centre at the area-weighted centroid and scale to unit area (what matching,
+            evaluation and training use); ``False`` keeps the shape as it is.
+        laplacian: ``"cotan"`` or ``"robust"`` (point clouds always use the robust Laplacian).
+        cache: read and write the disk cache; cache_dir: its directory (default :func:`~torchfmap.cache_dir`).
+
+    Attributes:
+        shape: the normalised :class:`~torchfmap.Shape` (vertex order unchanged).
+        original: the shape as given.
+        center, scale: ``shape.verts = (original.verts − center) / scale`` (``[3]``, units of the file).
+        key: the cache key of the normalised geometry and Laplacian.
+    """
+
+    def __init__(self, shape: Shape, *, normalize: bool = True, laplacian: str = "cotan",
+                 cache: bool = True, cache_dir: str | os.PathLike | None = None) -> None:
+        if laplacian not in ("cotan", "robust"):
+            raise ValueError(f"unknown laplacian {laplacian!r} (expected 'cotan' or 'robust')")
+        self.original = shape
+        if normalize:
+            self.shape = shape.normalized(area=True, center=True)
+            self.scale = math.sqrt(shape.area())
+            self.center = (shape.verts - self.shape.verts * self.scale).mean(0)
+        else:
+            self.shape, self.scale, self.center = shape, 1.0, np.zeros(3)
+        self.laplacian, self.cache, self.cache_dir = laplacian, cache, cache_dir
+        self.key = cache_key("shape", self.shape.verts, self.shape.faces, {"laplacian": laplacian})
+        self._operators: tuple[sp.csr_matrix, np.ndarray] | None = None
+        self._bases: dict[str, Arrays] = {}
+        self._memo: dict[tuple, Any] = {}
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, **kwargs: Any) -> "PreparedShape":
+        """Load a shape file (see :func:`~torchfmap.load_shape`) and prepare it."""
+        return cls(load_shape(path), **kwargs)
+
+    # ------------------------------------------------------------------------------ geometry
+    @property
+    def name(self) -> str:
+        return self.shape.name
+
+    @property
+    def label(self) -> str:
+        """The file path or name, for messages."""
+        return self.original._label()
+
+    @property
+    def n_verts(self) -> int:
+        return self.shape.n_verts
+
+    @property
+    def verts(self) -> np.ndarray:
+        """``[n, 3]`` normalised vertex positions."""
+        return self.shape.verts
+
+    @property
+    def faces(self) -> np.ndarray | None:
+        return self.shape.faces
+
+    def operators(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """Stiffness ``W`` ``[n, n]`` and lumped mass ``[n]`` of the normalised shape."""
+        if self._operators is None:
+            self._operators = laplacian_and_mass(self.shape, laplacian=self.laplacian)
+        return self._operators
+
+    def check_k(self, k: int, what: str = "k") -> None:
+        """Raise ``ValueError`` unless ``k`` eigenpairs can be computed (``1 ≤ k ≤ n − 1``)."""
+        if not 1 <= k <= self.n_verts - 1:
+            raise ValueError(f"{what} {k} is above n - 1 = {self.n_verts - 1} for {self.label} ({self.n_verts} vertices)"
+                             if k >= 1 else f"{what} must be at least 1, got {k}")
+
+    # ---------------------------------------------------------------------------------- bases
+    def _basis_entry(self, mass: str, potential: np.ndarray | None) -> str:
+        if mass not in ("lumped", "fem"):
+            raise ValueError(f"unknown mass kind {mass!r} (expected 'lumped' or 'fem')")
+        if potential is None:
+            return f"{self.key}-basis-{mass}"
+        return f"{self.key}-basis-{mass}-v{hashlib.sha256(self._checked_potential(potential).tobytes()).hexdigest()[:16]}"
+
+    def _checked_potential(self, potential: np.ndarray) -> np.ndarray:
+        potential = np.asarray(potential, dtype=np.float64)
+        if potential.shape != (self.n_verts,):
+            raise ValueError(f"potential must have shape [{self.n_verts}], got {list(potential.shape)}")
+        if not np.all(np.isfinite(potential)):
+            raise ValueError(f"potential for {self.label} has {int(np.sum(~np.isfinite(potential)))} non-finite values")
+        if potential.min() < 0:
+            # W + M diag(v) would not be positive semi-definite: the solver's shift assumes it is.
+            raise ValueError(f"potential for {self.label} must be non-negative, its minimum is {potential.min():.4g}")
+        return potential
+
+    def cached_basis(self, k: int, *, mass: str = "lumped", potential: np.ndarray | None = None) -> Arrays | None:
+        """The first ``k`` pairs if they are in memory or in the disk cache (no solve), else ``None``."""
+        entry = self._basis_entry(mass, potential)
+        have = self._bases.get(entry)
+        if (have is None or have[0].shape[0] < k) and self.cache:
+            stored = load_entry(entry, self.cache_dir)
+            if stored is not None and (have is None or stored["evals"].shape[0] > have[0].shape[0]):
+                have = self._bases[entry] = (stored["evals"], stored["evecs"], stored["mass"])
+        if have is None or have[0].shape[0] < k:
+            return None
+        return have[0][:k], have[1][:, :k], have[2]
+
+    def in_cache(self, k: int, *, gradients: bool = False, wks: int | None = None) -> bool:
+        """Whether ``k`` eigenpairs (and the gradient operators, and the WKS input of ``wks``
+        energies) can be had without computing anything."""
+        if self.cached_basis(k) is None:
+            return False
+        if not self.cache:
+            return not gradients and not wks
+        d = cache_dir(self.cache_dir)
+        if gradients and not (d / f"{self._gradient_entry(30)}.npz").exists():
+            return False
+        return not wks or (d / f"{self._wks_entry(wks, k)}.npz").exists()
+
+    def basis_arrays(self, k: int, *, mass: str = "lumped", potential: np.ndarray | None = None,
+                     workers: int | None = None) -> Arrays:
+        """``(evals [k], evecs [n, k], lumped mass [n])`` float64 of ``W φ = λ M φ``, solved only if
+        neither memory nor the cache holds ``k`` pairs; the larger basis is kept in both."""
+        self.check_k(k)
+        got = self.cached_basis(k, mass=mass, potential=potential)
+        if got is None:
+            self.store_basis(_solve(self, k, mass, potential, workers), mass=mass, potential=potential)
+            got = self.cached_basis(k, mass=mass, potential=potential)
+        return got  # type: ignore[return-value]
+
+    def store_basis(self, arrays: Arrays, *, mass: str = "lumped", potential: np.ndarray | None = None) -> None:
+        """Keep a solved basis (in memory, and in the cache unless a larger one is there)."""
+        entry = self._basis_entry(mass, potential)
+        have = self._bases.get(entry)
+        if have is not None and have[0].shape[0] >= arrays[0].shape[0]:
+            return
+        self._bases[entry] = arrays
+        if self.cache:
+            save_entry(entry, {"evals": arrays[0], "evecs": arrays[1], "mass": arrays[2]}, self.cache_dir)
+
+    def basis(self, k: int, *, mass: str = "lumped", potential: np.ndarray | None = None,
+              dtype: "torch.dtype | None" = None, device: "torch.device | str | None" = None) -> "SpectralBasis":
+        """The ``k`` lowest eigenpairs as a :class:`~torchfmap.SpectralBasis` (``evals`` ``[k]``
+        units 1/area, ``evecs`` ``[n, k]`` M-orthonormal, ``mass`` ``[n]`` units area), float64 by default."""
+        import torch
+
+        from .spectral import SpectralBasis
+
+        to = dict(dtype=dtype or torch.float64, device=device)
+        evals, evecs, lumped = self.basis_arrays(k, mass=mass, potential=potential)
+        return SpectralBasis(torch.as_tensor(evals, **to), torch.as_tensor(evecs, **to), torch.as_tensor(lumped, **to))
+
+    # ---------------------------------------------------------------------------- descriptors
+    def descriptors(self, kind: str = "wks", n_descr: int = 100, step: int = 5, k: int = 100) -> "torch.Tensor":
+        """Spectral descriptors ``[n, ⌈n_descr/step⌉]`` float64 from the first ``k`` eigenpairs,
+        each column of unit M-norm (see :func:`torchfmap.descriptors.spectral_descriptors`)."""
+        memo_key = ("descriptors", kind, n_descr, step, k)
+        if memo_key not in self._memo:
+            from .descriptors import spectral_descriptors
+
+            self._memo[memo_key] = spectral_descriptors(self.basis(k), kind, n_descr, step)
+        return self._memo[memo_key]
+
+    def wks_input(self, n_wks: int, k: int) -> "torch.Tensor":
+        """``[n, n_wks]`` float64 WKS of all energies (the network input of WKS models), cached on disk."""
+        memo_key = ("wks_input", n_wks, k)
+        if memo_key not in self._memo:
+            import torch
+
+            entry_name = self._wks_entry(n_wks, k)
+            stored = load_entry(entry_name, self.cache_dir) if self.cache else None
+            if stored is None:
+                w = self.descriptors("wks", n_wks, 1, k)
+                if self.cache:
+                    save_entry(entry_name, {"wks": w.numpy()}, self.cache_dir)
+            else:
+                w = torch.as_tensor(stored["wks"], dtype=torch.float64)
+            self._memo[memo_key] = w
+        return self._memo[memo_key]
+
+    def orientation_operators(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> "torch.Tensor":
+        """``[d, k, k]`` orientation operators (Ren et al. 2018) of the descriptors of
+        :meth:`descriptors` ``(kind, n_descr, step, k_descr)`` in the first ``k`` basis functions."""
+        memo_key = ("orientation", kind, n_descr, step, k_descr, k)
+        if memo_key not in self._memo:
+            from .fmap.solve import orientation_operators
+
+            if self.faces is None:
+                raise ValueError(f"{self.label}: a point cloud has no orientation operators (no faces)")
+            self._memo[memo_key] = orientation_operators(
+                self.verts, self.faces, self.descriptors(kind, n_descr, step, k_descr), self.basis(k).evecs)
+        return self._memo[memo_key]
+
+    # --------------------------------------------------------------------- DiffusionNet operators
+    def gradient_arrays(self, k_neighbors: int = 30) -> dict[str, np.ndarray]:
+        """Tangent frames ``[n, 3, 3]`` and the gradient operators as COO arrays (``rows``, ``cols``,
+        ``vals_x``, ``vals_y``) of :func:`torchfmap.gradients.gradient_operators`, cached on disk."""
+        memo_key = ("gradients", k_neighbors if self.faces is None else None)
+        if memo_key in self._memo:
+            return self._memo[memo_key]
+        entry_name = self._gradient_entry(k_neighbors)
+        entry = load_entry(entry_name, self.cache_dir) if self.cache else None
+        if entry is None:
+            from .gradients import gradient_arrays
+
+            entry = gradient_arrays(self.verts, self.faces, k_neighbors=k_neighbors)
+            if self.cache:
+                save_entry(entry_name, entry, self.cache_dir)
+        self._memo[memo_key] = entry
+        return entry
+
+    def _gradient_entry(self, k_neighbors: int) -> str:
+        return f"{self.key}-gradops-v{_GRAD_VERSION}" + (f"-nn{k_neighbors}" if self.faces is None else "")
+
+    def _wks_entry(self, n_wks: int, k: int) -> str:
+        return f"{self.key}-wks{n_wks}-k{k}"
+
+    def diffusion_operators(self, k_eig: int, *, k_neighbors: int = 30, dtype: "torch.dtype | None" = None,
+                            device: "torch.device | str | None" = None) -> "DiffusionOperators":
+        """What a DiffusionNet forward needs (:class:`~torchfmap.gradients.DiffusionOperators`):
+        ``k_eig`` eigenpairs, frames and gradient operators, as tensors of ``dtype`` (default float32)."""
+        import torch
+
+        from .gradients import DiffusionOperators, to_torch_sparse
+
+        dtype = dtype or torch.float32
+        b = self.basis(k_eig, dtype=dtype, device=device)
+        g = self.gradient_arrays(k_neighbors)
+        n = self.n_verts
+        return DiffusionOperators(
+            mass=b.mass, evals=b.evals, evecs=b.evecs,
+            gradX=to_torch_sparse(g["rows"], g["cols"], g["vals_x"], n, dtype, device),
+            gradY=to_torch_sparse(g["rows"], g["cols"], g["vals_y"], n, dtype, device),
+            frames=torch.as_tensor(g["frames"], dtype=dtype, device=device),
+        )
+
+
+def prepare(shape: "Shape | PreparedShape | str | os.PathLike", **kwargs: Any) -> PreparedShape:
+    """A :class:`PreparedShape` from a shape, a file path, or a prepared shape (returned as is)."""
+    if isinstance(shape, PreparedShape):
+        return shape
+    if isinstance(shape, Shape):
+        return PreparedShape(shape, **kwargs)
+    return PreparedShape.load(shape, **kwargs)
+
+
+def _solve(shape: PreparedShape, k: int, mass: str = "lumped", potential: np.ndarray | None = None,
+           workers: int | None = None) -> Arrays:
+    """Solve ``k`` pairs of ``shape`` (no cache): what a forked child runs."""
+    W, M = shape.operators() if mass == "lumped" else laplacian_and_mass(shape.shape, laplacian=shape.laplacian, mass=mass)
+    lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
+    if potential is not None:
+        # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.
+        W = (W + sp.diags(lumped * shape._checked_potential(potential))).tocsr()
+        # A potential lifts the spectrum off Weyl's law, which shares the work between spectrum slices.
+        workers = 1
+    evals, evecs = eigsh_smallest(W, M, k, workers=workers)
+    return evals, evecs, lumped
+
+
+def ensure_bases(shapes: Sequence[PreparedShape], k: int) -> None:
+    """Make sure every shape holds ``k`` lumped-mass eigenpairs, solving two shapes at once where
+    :func:`~torchfmap.parallel.can_fork` allows: one in a forked child, one BLAS thread each (on
+    two cores this beats one shape after the other, each split in two spectrum slices, since
+    slices cost extra solves). A shape given twice is solved once."""
+    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None}.values())
+    for s in todo:
+        s.check_k(k)
+    while todo:
+        a = todo.pop(0)
+        if todo and can_fork():
+            b = todo.pop(0)
+            with single_threaded_blas(), forked(_solve, b, k, "lumped", None, 1) as other:
+                got_a = _solve(a, k, workers=1)
+                got_b = other()
+            if isinstance(got_b, Exception):
+                raise got_b
+            a.store_basis(got_a)
+            b.store_basis(got_b if got_b is not None else _solve(b, k))  # None: the child died
+        else:
+            a.store_basis(_solve(a, k))
+
+
+@contextlib.contextmanager
+def bases_in_background(shapes: Sequence[PreparedShape], k: int) -> Iterator[None]:
+    """Solve the ``k``-pair bases the shapes lack in forked children while the block runs.
+
+    The command line imports torch (1.3 s) inside the block, so the solves cost no wall time
+    of their own. On leaving the block the results are stored (memory and cache); where forking
+    is not possible, or a child fails, the bases are solved on leaving as :func:`ensure_bases` does.
+    """
+    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None and 1 <= k < s.n_verts}.values())[:2]
+    if not todo or not can_fork():
+        yield
+        ensure_bases(shapes, k)
+        return
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(single_threaded_blas())
+        results = [(s, stack.enter_context(forked(_solve, s, k, "lumped", None, 1))) for s in todo]
+        yield
+        for s, result in results:
+            got = result()
+            if isinstance(got, tuple):
+                s.store_basis(got)
+    ensure_bases(shapes, k)
+
+
+# ------------------------------------------------------------------ functions on unprepared shapes
+def compute_basis(
+    shape: Shape,
+    k: int,
+    *,
+    laplacian: str = "cotan",
+    mass: str = "lumped",
+    potential: np.ndarray | None = None,
+    dtype: "torch.dtype | None" = None,
+    device: "torch.device | str | None" = None,
+    cache: bool = True,
+    cache_dir: str | os.PathLike | None = None,
+) -> "SpectralBasis":
+    """The ``k`` lowest eigenpairs of ``W φ = λ M φ`` on ``shape`` as it is (no rescaling).
+
+    Args:
+        shape: a mesh or point cloud.
+        k: number of eigenpairs (``k ≤ n − 1``).
+        laplacian: ``"cotan"`` or ``"robust"`` (see :func:`torchfmap.operators.laplacian_and_mass`).
+        mass: ``"lumped"`` (barycentric, default) or ``"fem"``.
+        potential: optional ``[n]`` non-negative potential for a Hamiltonian basis ``W + M diag(v)``.
+        dtype, device: of the returned tensors (default float64; computed in float64 regardless).
+        cache: read/write the disk cache (:mod:`torchfmap.cache`). A cached basis with more
+            eigenpairs is truncated instead of recomputed.
+        cache_dir: cache directory override.
+
+    Returns:
+        :class:`~torchfmap.SpectralBasis` with ``evals`` ``[k]``, ``evecs`` ``[n, k]``, ``mass`` ``[n]``.
+    """
+    p = PreparedShape(shape, normalize=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir)
+    return p.basis(k, mass=mass, potential=potential, dtype=dtype, device=device)
+
+
+def compute_bases(shapes: Sequence[Shape], k: int, *, laplacian: str = "cotan", dtype: "torch.dtype | None" = None,
+                  device: "torch.device | str | None" = None, cache: bool = True,
+                  cache_dir: str | os.PathLike | None = None) -> list["SpectralBasis"]:
+    """:func:`compute_basis` of each shape (lumped mass), two shapes at a time where possible
+    (:func:`ensure_bases`). Returns one :class:`~torchfmap.SpectralBasis` per shape, in order."""
+    prepared = [PreparedShape(s, normalize=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir) for s in shapes]
+    by_key = {p.key: p for p in prepared}  # a shape given twice is one prepared shape
+    ensure_bases(list(by_key.values()), k)
+    return [by_key[p.key].basis(k, dtype=dtype, device=device) for p in prepared]
+
+
+def diffusion_operators(shape: Shape, k_eig: int = 128, cache: bool = True, cache_dir: str | os.PathLike | None = None,
+                        *, laplacian: str = "cotan", k_neighbors: int = 30, dtype: "torch.dtype | None" = None,
+                        device: "torch.device | str | None" = None) -> "DiffusionOperators":
+    """:meth:`PreparedShape.diffusion_operators` of ``shape`` as it is (no rescaling): ``mass`` ``[n]``,
+    ``evals`` ``[k_eig]``, ``evecs`` ``[n, k_eig]``, sparse CSR ``gradX``/``gradY`` ``[n, n]``
+    (units 1/length), ``frames`` ``[n, 3, 3]``; float32 by default."""
+    p = PreparedShape(shape, normalize=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir)
+    return p.diffusion_operators(k_eig, k_neighbors=k_neighbors, dtype=dtype, device=device)
