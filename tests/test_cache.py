@@ -61,7 +61,7 @@ def test_second_call_is_bit_identical(tmp_cache, make_bumpy_sphere, count_solves
     b1 = compute_basis(s, 20)
     assert count_solves == [20]
     files = entries(tmp_cache)
-    assert len(files) == 1 and files[0].startswith("basis-")
+    assert len(files) == 1 and files[0].endswith("-basis-lumped.npz")
     assert leftovers(tmp_cache) == []
     b2 = compute_basis(s, 20)
     assert len(count_solves) == 1, "second call recomputed"

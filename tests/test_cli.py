@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import subprocess
+import shutil
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -208,26 +208,61 @@ def test_precomputed_basis_is_used_by_match(tiny_dataset, tmp_cache, tmp_path, c
     capsys.readouterr()
 
 
-def test_model_passes_through(pair_files, tmp_path, capsys, monkeypatch):
+def test_model_options_reach_the_matcher(pair_files, tmp_path, capsys, monkeypatch):
+    """--model and the options given reach torchfmap.match; options left out are the library's to choose."""
+    import torch
+
+    import torchfmap.learned
+    import torchfmap.matching
+    from torchfmap.matching import MatchResult
+
     src, tgt, inv = pair_files
     seen = {}
 
-    def match_with_model(source, target, model, **kwargs):
-        seen["model"], seen["zoomout_to"] = model, kwargs.get("zoomout_to")
-        return np.zeros(source.n_verts, dtype=np.int64)
+    def fake_match(source, target, model, **kwargs):
+        seen.clear()
+        seen.update(model=model, **kwargs)
+        return MatchResult(np.zeros(source.n_verts, dtype=np.int64), torch.eye(3), "model")
 
-    fake = types.ModuleType("torchfmap.learned")
-    fake.match_with_model = match_with_model
-    monkeypatch.setitem(sys.modules, "torchfmap.learned", fake)
+    monkeypatch.setattr(torchfmap.matching, "match", fake_match)
+    monkeypatch.setattr(torchfmap.learned, "load_model", lambda name: f"loaded {name}")
     out = tmp_path / "m.txt"
     assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model"]) == 0
-    assert seen == {"model": "my-model", "zoomout_to": "auto"}  # the model's size decides
+    assert seen == {"model": "loaded my-model", "cache": True}  # the model's size decides ZoomOut's
     assert (read_map(out) == 0).all()
     assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--k-final", "60"]) == 0
-    assert seen["zoomout_to"] == 60
-    assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--refine", "none"]) == 0
-    assert seen["zoomout_to"] is None
+    assert seen["k_final"] == 60
+    assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--refine", "none",
+                 "--save-fmap", str(tmp_path / "C.npy")]) == 0
+    assert seen["refine"] == "none" and np.load(tmp_path / "C.npy").shape == (3, 3)
     capsys.readouterr()
+
+
+def test_options_of_the_other_path_are_refused(pair_files, tmp_path, capsys):
+    src, tgt, _ = pair_files
+    rc = main(["match", str(src), str(tgt), "-o", str(tmp_path / "m.txt"), "--model", "pretrained", "--w-desc", "2"])
+    assert_user_error(rc, capsys, "--w-desc", "classical")
+    rc = main(["match", str(src), str(tgt), "-o", str(tmp_path / "m.txt"), "--finetune-steps", "3"])
+    assert_user_error(rc, capsys, "--finetune-steps", "learned")
+    rc = main(["match", str(src), str(tgt), "-o", str(tmp_path / "m.txt"), "--refine", "none", "--k-final", "30"])
+    assert_user_error(rc, capsys, "--k-final", "zoomout")
+
+
+def test_match_pairs_writes_one_map_per_pair(pair_files, tmp_path, capsys):
+    src, tgt, inv = pair_files
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{src} {tgt}\n# a comment\n{tgt.name} {src.name}\n")  # the second pair relative to the file
+    shutil.copy(src, tmp_path / src.name)
+    shutil.copy(tgt, tmp_path / tgt.name)
+    out = tmp_path / "maps"
+    assert main(["match", "--pairs", str(pairs), "-o", str(out), *SMALL_K]) == 0
+    written = sorted(p.name for p in out.iterdir())
+    assert written == sorted([f"{src.stem}__{tgt.stem}.txt", f"{tgt.stem}__{src.stem}.txt"])
+    assert (read_map(out / f"{src.stem}__{tgt.stem}.txt") == inv).mean() > 0.9
+    capsys.readouterr()
+    bad = tmp_path / "bad.txt"
+    bad.write_text(f"{src}\n")
+    assert_user_error(main(["match", "--pairs", str(bad), "-o", str(out)]), capsys, "bad.txt:1", "SOURCE TARGET")
 
 
 # ------------------------------------------------------------------------------------------ errors
@@ -320,18 +355,6 @@ def test_error_unreadable_mesh(tmp_path, capsys):
     assert_user_error(rc, capsys, "a.off")
 
 
-def test_error_learned_unavailable(pair_files, tmp_path, capsys):
-    try:
-        import torchfmap.learned  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("this build has torchfmap.learned")
-    src, tgt, _ = pair_files
-    rc = main(["match", str(src), str(tgt), "-o", str(tmp_path / "m.txt"), "--model", "whatever"])
-    assert_user_error(rc, capsys, "learned models are not available in this build")
-
-
 # ------------------------------------------------------------------------------------------ real data
 
 
@@ -371,4 +394,5 @@ def test_rotations_flag_needs_a_model(tmp_path, capsys):
     trimesh.creation.icosphere(2).export(a)
     rc = main(["match", str(a), str(a), "-o", str(tmp_path / "m.txt"), "--rotations", "8"])
     assert rc != 0
-    assert "--rotations 8" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--rotations" in err and "learned" in err

@@ -121,7 +121,7 @@ def test_diffusion_operators_shapes_and_cache_hit(tmp_path, monkeypatch):
     assert ops.mass.shape == (n,) and ops.evals.shape == (20,) and ops.evecs.shape == (n, 20)
     assert ops.gradX.shape == (n, n) and ops.gradX.layout == torch.sparse_csr and ops.gradX.dtype == torch.float32
     assert ops.frames.shape == (n, 3, 3)
-    assert len(list(tmp_path.glob("gradops-*.npz"))) == 1
+    assert len(list(tmp_path.glob("*-gradops-*.npz"))) == 1
 
     def boom(*a, **k):  # a cache hit must not recompute anything
         raise AssertionError("recomputed despite a cache entry")

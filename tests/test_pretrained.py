@@ -51,8 +51,8 @@ def test_rotation_search_rescues_a_pose_the_network_misreads(faust_dir: Path):
     searched = match_with_model(sa, sb, "faust_r_xyz", k_final=100, step=5, rotations=8)
     e_plain, e_search = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p_s2t, ca, cb)])[0].mean() for r in (plain, searched))
     assert e_plain > 0.1 and e_search < 0.03, (e_plain, e_search)
-    with pytest.raises(ValueError, match="rotations > 1 needs zoomout_to"):
-        match_with_model(sa, sb, "faust_r_xyz", rotations=8)
+    with pytest.raises(ValueError, match="rotations > 1 needs ZoomOut"):
+        match_with_model(sa, sb, "faust_r_xyz", rotations=8, refine="none")
 
 
 def test_pretrained_is_rotation_invariant(faust_dir: Path):

@@ -47,7 +47,9 @@ def test_datamodule_items_and_cache(tmp_cache):
     dm = smoke_datamodule()
     dm.prepare_data()
     prepared = sorted(p.name for p in tmp_cache.glob("*.npz"))
-    assert sum(n.startswith("trainprep-") for n in prepared) == 6
+    # each of the 6 shapes: its basis and its gradient operators, one entry each
+    assert sum(n.endswith("-basis-lumped.npz") for n in prepared) == 6
+    assert sum("-gradops-" in n for n in prepared) == 6
     dm.prepare_data()  # resuming: nothing recomputed, nothing new
     assert sorted(p.name for p in tmp_cache.glob("*.npz")) == prepared
     dm.setup("fit")

@@ -40,7 +40,7 @@ class GeodesicDistances:
             raise ValueError(f"unknown geodesic method {method!r} (expected one of {METHODS})")
         self.method = "heat" if shape.faces is None else method
         self.sqrt_area = float(np.sqrt(shape.area()))
-        self._memo: dict[int, tuple[float, np.ndarray]] | None = {} if memo else None
+        self._memo: dict[int, np.ndarray] | None = {} if memo else None
         if self.method == "exact":
             from pygeodesic.geodesic import PyGeodesicAlgorithmExact
 
@@ -51,37 +51,39 @@ class GeodesicDistances:
             self._heat = (pp3d.PointCloudHeatSolver(shape.verts) if shape.faces is None
                           else pp3d.MeshHeatMethodDistanceSolver(shape.verts, shape.faces))
 
-    def _row(self, v: int, radius: float) -> np.ndarray:
-        if self.method == "heat":
-            return np.asarray(self._heat.compute_distance(int(v)), dtype=np.float64)
-        return self._exact.geodesicDistances(np.array([int(v)]), None, radius)[0]
-
     def from_source(self, v: int) -> np.ndarray:
         """``[n]`` distances from vertex ``v`` to every vertex (units of the mesh)."""
-        return self.lookup(v, None)
+        if self._memo is not None and int(v) in self._memo:
+            return self._memo[int(v)]
+        if self.method == "heat":
+            row = np.asarray(self._heat.compute_distance(int(v)), dtype=np.float64)
+        else:
+            row = self._exact.geodesicDistances(np.array([int(v)]), None)[0]
+        if self._memo is not None:
+            self._memo[int(v)] = row = row.astype(np.float32)
+        return row
 
-    def lookup(self, v: int, targets: np.ndarray | None) -> np.ndarray:
-        """Distances from vertex ``v`` to the vertices ``targets`` ``[t]`` (all vertices for ``None``).
+    def lookup(self, v: int, targets: np.ndarray) -> np.ndarray:
+        """Distances from vertex ``v`` to the vertices ``targets`` ``[t]``.
 
-        Exact distances propagate only as far as the farthest target: from 0.1 √area, doubled
-        until every target is reached, so that the small errors of a good map cost little.
+        Exact distances propagate only as far as the farthest target needs: from 0.1 √area,
+        doubled until every target is reached, so that the small errors of a good map cost little
+        (0.6 ms against 70 ms for a whole row on a 5k-vertex mesh). With ``memo``, whole rows.
         """
-        whole = np.inf
-        radius = whole if (targets is None or self.method == "heat") else 0.1 * self.sqrt_area
-        while True:
-            row = self._cached(v, radius)
-            d = row if targets is None else row[np.asarray(targets)]
-            if radius == whole or np.all(np.isfinite(d)):
-                return d
-            radius = whole if radius > 2 * self.sqrt_area else 2 * radius
-
-    def _cached(self, v: int, radius: float) -> np.ndarray:
-        if self._memo is None:
-            return self._row(v, radius)
-        have = self._memo.get(int(v))
-        if have is None or have[0] < radius:
-            have = self._memo[int(v)] = (radius, self._row(v, radius).astype(np.float32))
-        return have[1]
+        targets = np.asarray(targets)
+        if self.method == "heat" or self._memo is not None:
+            return self.from_source(v)[targets]
+        wanted, where = np.unique(targets, return_inverse=True)
+        radius = 0.1 * self.sqrt_area
+        while radius <= 4 * self.sqrt_area:
+            try:
+                d = self._exact.geodesicDistances(np.array([int(v)]), wanted, radius)[0]
+            except OverflowError:  # pygeodesic's report of a target left unreached
+                d = None
+            if d is not None and np.all(np.isfinite(d)):
+                return d[where]
+            radius *= 2
+        return self.from_source(v)[targets]
 
 
 def geodesic_error(target: Shape, p2p: np.ndarray, corr_source: np.ndarray, corr_target: np.ndarray,
