@@ -9,8 +9,9 @@ alternating so that drift on a shared machine hits both):
    same work: load, WKS (100 energies, every 5th), K = 20 solve with orientation, ZoomOut 20 → 100
    in steps of 5, write;
 2. ``torchfmap match ... --model pretrained`` against row 1's classical command;
-3. ``torchfmap match --pairs FILE -o DIR`` over ``--batch`` pairs, per pair, against pyFM looping
-   over the same pairs in one process (each mesh loaded and its basis solved once);
+3. ``torchfmap match --pairs FILE -o DIR`` over all ordered pairs of ``--batch`` shapes, per pair,
+   against pyFM looping over the same pairs in one process (each mesh loaded and its basis
+   solved once, on both sides);
 4. ``torchfmap --help``.
 
 The cache is emptied before every torchfmap run (``TORCHFMAP_CACHE`` points at a fresh folder).
@@ -76,14 +77,16 @@ def main() -> int:
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
     ap.add_argument("--pairs", type=int, default=2, help="single pairs timed (rows 1-2)")
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--batch", type=int, default=10, help="pairs of the batch row (3)")
+    ap.add_argument("--batch", type=int, default=4, help="shapes of the batch row (3): all their ordered pairs")
     args = ap.parse_args()
     off = Path(args.data) / "off"
     if not off.is_dir():
         print(f"no data at {off}", file=sys.stderr)
         return 2
     names = [f"tr_reg_{i:03d}" for i in range(80, 100)]
-    pair_list = [(str(off / f"{names[i]}.off"), str(off / f"{names[(i + 7) % 20]}.off")) for i in range(max(args.pairs, args.batch))]
+    pair_list = [(str(off / f"{names[i]}.off"), str(off / f"{names[(i + 7) % 20]}.off")) for i in range(args.pairs)]
+    batch_shapes = [str(off / f"{n}.off") for n in names[: args.batch]]
+    batch_pairs = [(a, b) for a in batch_shapes for b in batch_shapes if a != b]
     work = Path(tempfile.mkdtemp(prefix="tfm-cli-bench-"))
     cache = work / "cache"
     env = {**os.environ, "TORCHFMAP_CACHE": str(cache)}
@@ -91,7 +94,7 @@ def main() -> int:
     (work / "pyfm.py").write_text(PYFM_SCRIPT)
     rows = []
     try:
-        for src, tgt in pair_list[: args.pairs]:
+        for src, tgt in pair_list:
             (work / "one.txt").write_text(f"{src} {tgt}\n")
             (work / "pyfm_out").mkdir(exist_ok=True)
             label = f"{Path(src).stem} -> {Path(tgt).stem}"
@@ -103,12 +106,12 @@ def main() -> int:
             tm, tc2 = paired(model, classical, args.runs)
             rows.append((f"--model pretrained, {label}", tm, "classical match", tc2, tm / tc2))
         batch = work / "pairs.txt"
-        batch.write_text("".join(f"{a} {b}\n" for a, b in pair_list[: args.batch]))
+        batch.write_text("".join(f"{a} {b}\n" for a, b in batch_pairs))
         (work / "pyfm_batch").mkdir(exist_ok=True)
-        n = args.batch
+        n = len(batch_pairs)
         tb = timed(cli + ["match", "--pairs", str(batch), "-o", str(work / "out")], env, cache) / n
         tpb = timed([sys.executable, str(work / "pyfm.py"), str(batch), str(work / "pyfm_batch")]) / n
-        rows.append((f"match --pairs, {n} pairs, per pair", tb, "pyFM loop in one process, per pair", tpb, tpb / tb))
+        rows.append((f"match --pairs, {n} pairs of {args.batch} shapes, per pair", tb, "pyFM loop in one process, per pair", tpb, tpb / tb))
         th, _ = paired(lambda: timed(cli + ["--help"]), lambda: 0.0, args.runs)
         rows.append(("torchfmap --help", th, "", float("nan"), float("nan")))
     finally:

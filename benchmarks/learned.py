@@ -9,7 +9,7 @@ For every pair (source → target), in one run and on the same maps:
 * ``network + ZoomOut``: then ZoomOut to ``zoomout_size(k)`` (100 for k = 50, 200 for k = 128) in
   steps of 5 (on 1500 samples, final step at full resolution) — what ``torchfmap match --model``
   does by default;
-* ``classical``: :func:`torchfmap.pipeline.match_shapes` with its defaults;
+* ``classical``: :func:`torchfmap.matching.match_shapes` with its defaults;
 * ``network + ZoomOut, classical check``: of the two maps above, the one with the smaller
   ``‖CᵀC − I‖`` (:func:`torchfmap.fmap.select_pointmap`), as ``--with-classical`` does.
 

@@ -1,7 +1,5 @@
 """``python -m torchfmap``: the same as the ``torchfmap`` command."""
-import sys
-
-from .cli import main
+from .cli import run
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -29,8 +29,11 @@ def can_fork() -> bool:
 
 
 @contextlib.contextmanager
-def forked(fn: Callable, *args) -> Iterator[Callable[[], object]]:
+def forked(fn: Callable, *args, niceness: int = 0) -> Iterator[Callable[[], object]]:
     """Run ``fn(*args)`` in a forked child process while the ``with`` block runs.
+
+    ``niceness`` lowers the child's scheduling priority (``os.nice``), for a child that should
+    take what this process leaves of the CPUs.
 
     Yields ``result()``, which waits for the child and returns what ``fn`` returned, the exception
     it raised, or ``None`` if the child died. Leaving the block before ``result()`` has returned
@@ -38,7 +41,7 @@ def forked(fn: Callable, *args) -> Iterator[Callable[[], object]]:
     """
     ctx = mp.get_context("fork")
     receive, send = ctx.Pipe(duplex=False)
-    child = ctx.Process(target=_child_main, args=(send, fn, args), daemon=True)
+    child = ctx.Process(target=_child_main, args=(send, fn, args, niceness), daemon=True)
     child.start()
     send.close()
     got: list = []
@@ -60,9 +63,11 @@ def forked(fn: Callable, *args) -> Iterator[Callable[[], object]]:
         child.join()
 
 
-def _child_main(send, fn: Callable, args: tuple) -> None:
+def _child_main(send, fn: Callable, args: tuple, niceness: int = 0) -> None:
     # Ctrl-C reaches the whole process group: the parent decides, and stops this child itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if niceness:
+        os.nice(niceness)
     try:
         send.send(fn(*args))
     except Exception as exc:  # reported to the parent, which decides what to do

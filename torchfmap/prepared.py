@@ -328,9 +328,11 @@ def ensure_bases(shapes: Sequence[PreparedShape], k: int) -> None:
 def bases_in_background(shapes: Sequence[PreparedShape], k: int) -> Iterator[None]:
     """Solve the ``k``-pair bases the shapes lack in forked children while the block runs.
 
-    The command line imports torch (1.3 s) inside the block, so the solves cost no wall time
-    of their own. On leaving the block the results are stored (memory and cache); where forking
-    is not possible, or a child fails, the bases are solved on leaving as :func:`ensure_bases` does.
+    The command line imports torch (1.0–1.3 s) inside the block, so the solves cost little wall
+    time of their own. One child per shape, one BLAS thread each, at a lower priority: the block's
+    work keeps a core, the children share the other and take both once the block is done. On
+    leaving the block the results are stored (memory and cache); where forking is not possible,
+    or a child fails, the bases are solved on leaving as :func:`ensure_bases` does.
     """
     todo = list({id(s): s for s in shapes if s.cached_basis(k) is None and 1 <= k < s.n_verts}.values())[:2]
     if not todo or not can_fork():
@@ -339,7 +341,7 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int) -> Iterator[Non
         return
     with contextlib.ExitStack() as stack:
         stack.enter_context(single_threaded_blas())
-        results = [(s, stack.enter_context(forked(_solve, s, k, "lumped", None, 1))) for s in todo]
+        results = [(s, stack.enter_context(forked(_solve, s, k, "lumped", None, 1, niceness=10))) for s in todo]
         yield
         for s, result in results:
             got = result()

@@ -7,7 +7,7 @@ takes batched tensors ``x`` ``[B, n, C]``, ``mass`` ``[B, n]``, ``evals`` ``[B, 
 ``[B, n, k]``; :class:`DiffusionNet` also accepts unbatched ones (``[n, C]``, ``[n]``, ``[k]``,
 ``[n, k]``). The gradient operators ``gradX``/``gradY`` are torch sparse ``[n, n]`` matrices (CSR is
 fastest on CPU; COO and dense also work), either one matrix shared by the whole batch or a list of
-``B`` of them. Operators come from :func:`torchfmap.gradients.diffusion_operators`; nothing here
+``B`` of them. Operators come from :meth:`torchfmap.PreparedShape.diffusion_operators`; nothing here
 computes or reads them.
 """
 from __future__ import annotations
