@@ -115,7 +115,7 @@ def main() -> int:
                         p2p = run_pyfm(sa, sb, args, meshes)
                     sec = time.perf_counter() - t
                     if geo_name != b:
-                        geo_name, geo = b, GeodesicDistances(sb, memo=True)
+                        geo_name, geo = b, GeodesicDistances(sb)
                     err = 100 * float(evaluate_pairs({b: (sb, geo)}, [(b, p2p, corr[a], corr[b])])[0].mean())
                     done[key] = r = {"set": set_name, "method": method, "source": a, "target": b, "error": err, "seconds": sec}
                     log.write(json.dumps(r) + "\n")

@@ -114,7 +114,7 @@ def main() -> int:
                 maps[METHODS[3]] = cands[best].numpy()
                 secs[METHODS[3]] = secs["network + ZoomOut"] + secs["classical"] + time.perf_counter() - t
             if geo_name != b:
-                geo_name, geo = b, GeodesicDistances(sb.shape, memo=True)
+                geo_name, geo = b, GeodesicDistances(sb.shape)
             errs = evaluate_pairs({b: (sb.shape, geo)}, [(b, maps[m], corr[a], corr[b]) for m in methods])
             kept = ROTATION if args.rotations > 1 else ["network + ZoomOut", "classical"][best]
             r = {"source": a, "target": b, "kept": kept, "scores": scores,

@@ -160,7 +160,7 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rotations", type=int, metavar="N",
                    help="test-time search over N orientations of each shape about the model's up axis, the candidates "
                         "compared by ||C^T C - I|| after ZoomOut (default 1: none; for xyz-input models such as "
-                        "faust_r_xyz; WKS input does not depend on orientation)")
+                        "faust_r_xyz; refused for WKS input, which does not depend on orientation)")
     g.add_argument("--with-classical", action="store_true", default=None,
                    help="also run the classical pipeline and keep the map closer to an isometry (smaller ||C^T C - I||)")
     g = p.add_argument_group("refinement (both paths)")
@@ -273,7 +273,7 @@ def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
     from .prepared import bases_in_background
 
     k = _basis_size(args)
-    with bases_in_background([s for s in shapes if 1 <= k < s.n_verts], k):
+    with bases_in_background(shapes, k):
         from .matching import match
         from .learned import load_model
 

@@ -31,8 +31,10 @@ class GeodesicDistances:
     Args:
         shape: the mesh (point clouds always use the heat method).
         method: ``"exact"`` (MMP, default) or ``"heat"``.
-        memo: keep every distance row computed (``n`` float32 each), for callers that evaluate many
-            maps onto this target one at a time (training's validation).
+        memo: keep every whole distance row computed (``n`` float32 each) and answer every lookup
+            from whole rows: for the heat method, whose rows cost the same at any radius, when many
+            maps onto this target are evaluated one at a time. Exact lookups without it propagate
+            only as far as needed, which is cheaper for good maps.
     """
 
     def __init__(self, shape: Shape, method: str = "exact", memo: bool = False) -> None:

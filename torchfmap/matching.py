@@ -130,10 +130,10 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     Ren et al. 2018), defaults in :data:`CLASSICAL_DEFAULTS`.
 
     Model options (refused without one): k (map size, default the model's), finetune_steps,
-    finetune_lr (per-pair Adam steps of the unsupervised loss, on a copy), rotations (test-time
-    search over ``rotations`` orientations of each shape about ``up_axis``, for xyz-input
-    models; default axis: the one the model was trained with), with_classical (also run the
-    classical pipeline and keep the map closer to an isometry).
+    finetune_lr (per-pair Adam steps of the unsupervised loss, on a copy; lr default 1e-3),
+    rotations (test-time search over ``rotations`` orientations of each shape about ``up_axis``,
+    for models that read coordinates; default axis: the one the model was trained with),
+    with_classical (also run the classical pipeline and keep the map closer to an isometry).
 
     Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
     100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for a model), step (100 → 5
@@ -244,6 +244,9 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         if zoom <= k:
             raise ValueError(f"ZoomOut to {zoom} would not grow the network's map of size k={k}")
     rotations = int(o["rotations"])
+    if rotations > 1 and cfg["input"] == "wks":
+        raise ValueError(f"option rotations applies to models that read coordinates; this one reads WKS "
+                         f"(input {cfg['input']!r}), whose maps do not depend on orientation")
     if rotations < 1 or (rotations > 1 and zoom is None):
         raise ValueError(f"rotations={rotations}: needs rotations >= 1, and rotations > 1 needs ZoomOut refinement "
                          "(the candidate orientations are compared after ZoomOut)")
@@ -264,7 +267,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         tick("features")
         C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
         candidates = [C]
-        if rotations > 1 and cfg["input"] != "wks":
+        if rotations > 1:
             axis = axis_index(cfg["up_axis"] if o["up_axis"] is None else o["up_axis"])
             candidates = _rotation_candidates(net, x, y, fx, fy, C, k, rotations, axis)
     tick("fmap" if len(candidates) == 1 else "rotations")

@@ -125,7 +125,8 @@ def _factor_solve(factor: tuple, R: torch.Tensor, adjoint: bool = False) -> torc
 def _systems(G: torch.Tensor, R: torch.Tensor, lamD: torch.Tensor) -> torch.Tensor:
     """The ``[..., k_y, k_x, k_x]`` matrices ``G + diag(lamD[..., i, :])``, C-contiguous."""
     ky, kx = R.shape[-2], R.shape[-1]
-    batch = torch.broadcast_shapes(G.shape[:-2], R.shape[:-2], lamD.shape[:-2])
+    # numpy's rule, not torch.broadcast_shapes: that imports sympy on first use (0.4 s in a fresh process)
+    batch = np.broadcast_shapes(tuple(G.shape[:-2]), tuple(R.shape[:-2]), tuple(lamD.shape[:-2]))
     # empty + copy_ is several times faster than clone() of the expanded view
     H = torch.empty((*batch, ky, kx, kx), dtype=R.dtype, device=R.device)
     H.copy_(G.unsqueeze(-3).expand_as(H))

@@ -100,7 +100,8 @@ class FMapModule(FMapNet, L.LightningModule):
         geo = self._geodesics.get(name)
         if geo is None:
             verts = side["verts"][0].detach().cpu().double().numpy()
-            geo = GeodesicDistances(Shape(verts, side["faces"].cpu().numpy(), name=name), memo=True)
+            # Radius-bounded exact lookups: cheap for good maps, and each validation's predictions differ.
+            geo = GeodesicDistances(Shape(verts, side["faces"].cpu().numpy(), name=name))
             self._geodesics[name] = geo
         return geo
 
