@@ -68,23 +68,21 @@ class GeodesicDistances:
     def lookup(self, v: int, targets: np.ndarray) -> np.ndarray:
         """Distances from vertex ``v`` to the vertices ``targets`` ``[t]``.
 
-        Exact distances propagate only as far as the farthest target needs: from 0.1 √area,
-        doubled until every target is reached, so that the small errors of a good map cost little
+        Exact distances propagate only as far as the farthest target needs: to 0.1 √area, else
+        0.5 √area, else the whole surface, so that the small errors of a good map cost little
         (0.6 ms against 70 ms for a whole row on a 5k-vertex mesh). With ``memo``, whole rows.
         """
         targets = np.asarray(targets)
         if self.method == "heat" or self._memo is not None:
             return self.from_source(v)[targets]
         wanted, where = np.unique(targets, return_inverse=True)
-        radius = 0.1 * self.sqrt_area
-        while radius <= 4 * self.sqrt_area:
+        for radius in (0.1 * self.sqrt_area, 0.5 * self.sqrt_area):
             try:
                 d = self._exact.geodesicDistances(np.array([int(v)]), wanted, radius)[0]
             except OverflowError:  # pygeodesic's report of a target left unreached
-                d = None
-            if d is not None and np.all(np.isfinite(d)):
+                continue
+            if np.all(np.isfinite(d)):
                 return d[where]
-            radius *= 2
         return self.from_source(v)[targets]
 
 

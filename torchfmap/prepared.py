@@ -332,9 +332,11 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int) -> Iterator[Non
     time of their own. One child per shape, one BLAS thread each, at a lower priority: the block's
     work keeps a core, the children share the other and take both once the block is done. On
     leaving the block the results are stored (memory and cache); where forking is not possible,
-    or a child fails, the bases are solved on leaving as :func:`ensure_bases` does.
+    or a child fails, the bases are solved on leaving as :func:`ensure_bases` does. Shapes with
+    fewer than ``k + 1`` vertices are skipped.
     """
-    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None and 1 <= k < s.n_verts}.values())[:2]
+    shapes = [s for s in shapes if 1 <= k < s.n_verts]  # the caller reports sizes that cannot be solved
+    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None}.values())[:2]
     if not todo or not can_fork():
         yield
         ensure_bases(shapes, k)

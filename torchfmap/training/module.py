@@ -4,7 +4,7 @@ training and validation steps.
 
 Validation: the point map of ``C_xy`` (:func:`~torchfmap.fmap.convert.adjoint_fmap_to_pointmap`,
 ``p2p_yx``: each vertex of Y to a vertex of X) and its mean geodesic error on X
-(:func:`~torchfmap.eval.evaluate_pairs`), logged ×100 as ``val/geo_err``.
+(:func:`~torchfmap.eval.evaluate_pairs`, heat-method distances for speed), logged ×100 as ``val/geo_err``.
 """
 from __future__ import annotations
 
@@ -100,8 +100,10 @@ class FMapModule(FMapNet, L.LightningModule):
         geo = self._geodesics.get(name)
         if geo is None:
             verts = side["verts"][0].detach().cpu().double().numpy()
-            # Radius-bounded exact lookups: cheap for good maps, and each validation's predictions differ.
-            geo = GeodesicDistances(Shape(verts, side["faces"].cpu().numpy(), name=name))
+            # The heat method, rows kept: an untrained network's maps send predictions everywhere,
+            # which costs whole exact rows (100 s a pair on a 3k-vertex body, 4 s by heat). It
+            # reads about 10 % low: final figures come from `torchfmap eval` (exact).
+            geo = GeodesicDistances(Shape(verts, side["faces"].cpu().numpy(), name=name), method="heat", memo=True)
             self._geodesics[name] = geo
         return geo
 
