@@ -27,7 +27,6 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import torch
 
 warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")

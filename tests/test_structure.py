@@ -72,7 +72,9 @@ def test_only_training_and_the_cli_import_training():
 
 
 def test_help_does_not_import_torch():
-    code = ("import sys; from torchfmap.cli import main; rc = main(['match', '--help']); "
-            "rc2 = main(['match']); print('torch' in sys.modules, rc, rc2)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip().splitlines()[-1] == "False 0 2"
+    code = ("import sys; from torchfmap.cli import main; rc = main(['match', '--help']); rc2 = main(['match']); "
+            "rc3 = main(['match', 'a.off', 'b.off', '-o', 'm.txt', '--model', 'pretrained', '--w-lap', '0']); "
+            "print('torch' in sys.modules, rc, rc2, rc3)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert proc.stdout.strip().splitlines()[-1] == "False 0 2 2"  # help, a usage error, an option refused
+    assert "--w-lap applies to the classical pipeline" in proc.stderr

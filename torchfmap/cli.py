@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .defaults import CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, REFINE_DEFAULTS
+from .defaults import CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, REFINE_DEFAULTS, resolve_options
 
 __all__ = ["main", "read_map_file", "CLIError"]
 
@@ -174,9 +174,14 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
 
 
 def _match_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The matcher's options the user gave (the library supplies the defaults and refuses what
-    does not apply)."""
-    return {name: getattr(args, name) for name in _MATCH_OPTIONS if getattr(args, name, None) is not None}
+    """The matcher's options the user gave (the library supplies the defaults), refused at once
+    where they do not apply (:func:`torchfmap.defaults.resolve_options`, no torch needed)."""
+    given = {name: getattr(args, name) for name in _MATCH_OPTIONS if getattr(args, name, None) is not None}
+    try:
+        resolve_options(args.model is not None, given)
+    except ValueError as exc:
+        raise CLIError(_as_flags(_one_line(exc))) from None
+    return given
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -290,6 +295,7 @@ def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
 
 
 def cmd_match(args: argparse.Namespace) -> int:
+    _match_kwargs(args)  # an option that does not apply fails here, before any work
     if args.pairs is not None:
         return _match_pairs(args)
     if args.source is None or args.target is None:

@@ -1,5 +1,8 @@
-"""Defaults of the matcher's options (no imports, so that the command line can show them in
-``--help`` without loading torch)."""
+"""Defaults of the matcher's options and their resolution (no imports, so that the command line
+can show them in ``--help`` and refuse options that do not apply without loading torch)."""
+from __future__ import annotations
+
+from typing import Any
 
 #: Options of the classical path and their defaults (WKS, k = 20 with orientation, ZoomOut to 100).
 CLASSICAL_DEFAULTS = dict(descriptors="wks", n_descr=100, descr_step=5, k_init=20, w_desc=1.0, w_lap=1e-2,
@@ -11,3 +14,30 @@ REFINE_DEFAULTS = {"classical": dict(k_final=100, step=5), "model": dict(k_final
 #: The basis a shipped-size model needs at most with ZoomOut's default sizes (the command line
 #: starts solving it while torch loads).
 MODEL_BASIS_GUESS = 200
+
+
+def resolve_options(with_model: bool, given: dict[str, Any]) -> dict[str, Any]:
+    """The matcher's options in force: ``given`` (``None`` for left out) over the defaults of the
+    path, after refusing, with a ``ValueError`` naming it, any option that does not apply to the
+    path (classical or ``with_model``) or to the refinement chosen."""
+    path = "model" if with_model else "classical"
+    wrong = CLASSICAL_DEFAULTS if with_model else MODEL_DEFAULTS
+    for name, value in given.items():
+        if name in wrong and value is not None:
+            raise ValueError(f"option {name} applies to the {'classical pipeline' if with_model else 'learned path'}"
+                             f" only, not to {'a model' if with_model else 'the classical pipeline (no model given)'}")
+    opts = {**(MODEL_DEFAULTS if with_model else CLASSICAL_DEFAULTS), **REFINE_DEFAULTS[path],
+            "refine": "zoomout", "zoomout_samples": 1500, "icp_iters": None}
+    opts.update({k: v for k, v in given.items() if v is not None and k not in wrong})
+    if opts["refine"] not in ("zoomout", "icp", "none"):
+        raise ValueError(f"unknown refinement {opts['refine']!r} (expected 'zoomout', 'icp' or 'none')")
+    if opts["refine"] != "icp" and given.get("icp_iters") is not None:
+        raise ValueError("option icp_iters applies to refine='icp' only")
+    if opts["refine"] != "zoomout":
+        for name in ("k_final", "step"):
+            if given.get(name) is not None:
+                raise ValueError(f"option {name} applies to refine='zoomout' only")
+    opts["icp_iters"] = 10 if opts["icp_iters"] is None else opts["icp_iters"]
+    if int(opts["step"]) < 1:
+        raise ValueError(f"step must be at least 1, got {opts['step']}")
+    return opts

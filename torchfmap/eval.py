@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -155,7 +155,6 @@ class Evaluation:
     match_seconds: float = 0.0
     eval_seconds: float = 0.0
     method: str = "exact"
-    extra: dict = field(default_factory=dict)
 
     @property
     def per_pair(self) -> np.ndarray:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .defaults import CLASSICAL_DEFAULTS, MODEL_DEFAULTS, REFINE_DEFAULTS
+from .defaults import CLASSICAL_DEFAULTS, MODEL_DEFAULTS, REFINE_DEFAULTS, resolve_options
 from .features import axis_index, network_side, rotate_input
 from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.quality import orthogonality_error, select_pointmap
@@ -81,31 +81,6 @@ class _Timer:
         self.t = now
 
 
-def _options(model: Any, given: dict[str, Any]) -> dict[str, Any]:
-    """The options in force, after refusing those that do not apply to the chosen path."""
-    path = "classical" if model is None else "model"
-    wrong = CLASSICAL_DEFAULTS if model is not None else MODEL_DEFAULTS
-    for name, value in given.items():
-        if name in wrong and value is not None:
-            raise ValueError(f"option {name} applies to the {'classical pipeline' if model is not None else 'learned path'}"
-                             f" only, not to {'a model' if model is not None else 'the classical pipeline (no model given)'}")
-    opts = {**(CLASSICAL_DEFAULTS if model is None else MODEL_DEFAULTS), **REFINE_DEFAULTS[path],
-            "refine": "zoomout", "zoomout_samples": 1500, "icp_iters": None}
-    opts.update({k: v for k, v in given.items() if v is not None and k not in wrong})
-    if opts["refine"] not in ("zoomout", "icp", "none"):
-        raise ValueError(f"unknown refinement {opts['refine']!r} (expected 'zoomout', 'icp' or 'none')")
-    if opts["refine"] != "icp" and given.get("icp_iters") is not None:
-        raise ValueError("option icp_iters applies to refine='icp' only")
-    if opts["refine"] != "zoomout":
-        for name in ("k_final", "step"):
-            if given.get(name) is not None:
-                raise ValueError(f"option {name} applies to refine='zoomout' only")
-    opts["icp_iters"] = 10 if opts["icp_iters"] is None else opts["icp_iters"]
-    if int(opts["step"]) < 1:
-        raise ValueError(f"step must be at least 1, got {opts['step']}")
-    return opts
-
-
 def match(source: Any, target: Any, model: Any = None, *, descriptors: str | None = None, n_descr: int | None = None,
           descr_step: int | None = None, k_init: int | None = None, w_desc: float | None = None,
           w_lap: float | None = None, w_dcomm: float | None = None, w_orient: float | None = None,
@@ -149,7 +124,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
                  w_lap=w_lap, w_dcomm=w_dcomm, w_orient=w_orient, mask=mask, k=k, finetune_steps=finetune_steps,
                  finetune_lr=finetune_lr, rotations=rotations, up_axis=up_axis, with_classical=with_classical,
                  refine=refine, k_final=k_final, step=step, zoomout_samples=zoomout_samples, icp_iters=icp_iters)
-    o = _options(model, given)
+    o = resolve_options(model is not None, given)
     tick = _Timer(verbose)
     # X = target, Y = source: p2p_yx is then "for each source vertex, its target vertex".
     X, Y = prepare(target, cache=cache), prepare(source, cache=cache)

@@ -1,0 +1,81 @@
+"""The prepared shape: normalised once, one cache key, a basis that only grows, shared by the
+classical and the learned path."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import torchfmap as tfm
+import torchfmap.prepared as prepared
+from torchfmap import PreparedShape, Shape
+
+
+@pytest.fixture
+def solves(monkeypatch):
+    """The sizes of every eigensolve behind a prepared shape."""
+    calls: list[int] = []
+    real = prepared._solve
+
+    def counting(shape, k, *args, **kwargs):
+        calls.append(k)
+        return real(shape, k, *args, **kwargs)
+
+    monkeypatch.setattr(prepared, "_solve", counting)
+    return calls
+
+
+def test_normalised_once_and_reversible(make_bumpy_sphere):
+    s = make_bumpy_sphere(3)
+    moved = Shape(s.verts * 2.5 + np.array([1.0, -3.0, 0.5]), s.faces, name="moved")
+    p = PreparedShape(moved)
+    assert p.shape.area() == pytest.approx(1.0, rel=1e-10)
+    np.testing.assert_allclose(p.verts * p.scale + p.center, moved.verts, atol=1e-12)
+    assert PreparedShape(moved).key == p.key  # the key hashes the normalised geometry
+    assert PreparedShape(moved, laplacian="robust").key != p.key
+
+
+def test_basis_only_grows_and_the_cache_keeps_the_larger(tmp_cache, make_bumpy_sphere, solves):
+    s = make_bumpy_sphere(3)
+    p = PreparedShape(s)
+    b10 = p.basis(10)
+    b20 = p.basis(20)
+    assert solves == [10, 20]
+    np.testing.assert_allclose(b20.evals[:10], b10.evals, rtol=1e-8)
+    p.basis(15), p.basis(5)  # from memory
+    fresh = PreparedShape(s)  # another process would see the same: the cache holds the 20
+    assert fresh.basis(18).k == 18 and solves == [10, 20]
+    entries = [f.name for f in tmp_cache.iterdir() if f.suffix == ".npz"]
+    assert entries == [f"{p.key}-basis-lumped.npz"]
+    with pytest.raises(ValueError, match="above n - 1"):
+        p.basis(s.n_verts)
+
+
+def test_learned_match_solves_each_basis_once(tmp_cache, solves):
+    from torchfmap.data.synthetic import articulated_body, remesh_variant
+    from torchfmap.training import FMapModule
+
+    torch.manual_seed(0)
+    net = FMapModule(k_eig=24, width=16, n_blocks=2, out_channels=32, k=12, n_soft=200).eval()
+    src = PreparedShape(articulated_body(resolution=1, seed=3, name="src"))
+    tgt = PreparedShape(remesh_variant(articulated_body(resolution=1, seed=4, name="tgt"), seed=1)[0])
+    res = tfm.match(src, tgt, model=net, k_final=40, with_classical=True)
+    # k_eig = 24 for the network, 40 for ZoomOut, 100 for the classical check: one solve of 100
+    # per shape (here, or in the forked child that solves the other shape, which this list does not see)
+    assert solves in ([100], [100, 100])
+    for p in (src, tgt):
+        assert [f.name for f in tmp_cache.iterdir() if f.name.startswith(p.key) and "-basis-" in f.name] == [f"{p.key}-basis-lumped.npz"]
+        assert p.cached_basis(100) is not None and p.cached_basis(101) is None
+    assert res.method in ("model", "classical") and set(res.scores) == {"model", "classical"}
+    again = tfm.match(src, tgt)  # the classical path on the same prepared shapes: nothing solved
+    assert solves in ([100], [100, 100]) and again.p2p_s2t.shape == (src.n_verts,)
+
+
+def test_options_of_the_other_path_are_refused(make_bumpy_sphere):
+    s = make_bumpy_sphere(2)
+    with pytest.raises(ValueError, match="w_lap applies to the classical pipeline"):
+        tfm.match(s, s, model="pretrained", w_lap=0.1)
+    with pytest.raises(ValueError, match="rotations applies to the learned path"):
+        tfm.match(s, s, rotations=4)
+    with pytest.raises(ValueError, match="k_final applies to refine='zoomout'"):
+        tfm.match(s, s, refine="icp", k_final=30)
