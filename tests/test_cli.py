@@ -246,6 +246,8 @@ def test_options_of_the_other_path_are_refused(pair_files, tmp_path, capsys):
     assert_user_error(rc, capsys, "--finetune-steps", "learned")
     rc = main(["match", str(src), str(tgt), "-o", str(tmp_path / "m.txt"), "--refine", "none", "--k-final", "30"])
     assert_user_error(rc, capsys, "--k-final", "zoomout")
+    rc = main(["eval", str(tmp_path), "--model", "pretrained", "--w-orient", "0"])
+    assert_user_error(rc, capsys, "--w-orient", "classical")
 
 
 def test_match_pairs_writes_one_map_per_pair(pair_files, tmp_path, capsys):

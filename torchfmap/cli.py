@@ -548,6 +548,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .eval import evaluate_dataset, pck_curve
     from .viz import plot_pck
 
+    if args.maps_dir is None:
+        _match_kwargs(args)  # an option that does not apply fails here, before any work
     root = Path(args.dataset)
     if not root.is_dir():
         raise CLIError(f"{root}: no such dataset folder")
