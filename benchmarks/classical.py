@@ -98,7 +98,7 @@ def main() -> int:
     with open(out, "a") as log:
         for set_name, pair_list in sets.items():
             pair_list = pair_list[:: args.every][: args.limit] if args.limit else pair_list[:: args.every]
-            # Pairs sorted by target: one memoised geodesic solver alive at a time.
+            # Pairs sorted by target: one geodesic solver alive at a time.
             order = sorted(range(len(pair_list)), key=lambda j: pair_list[j][1])
             geo_name, geo = None, None
             for j in order:

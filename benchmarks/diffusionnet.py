@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchfmap.gradients import diffusion_operators
+from torchfmap import PreparedShape, diffusion_operators
 from torchfmap.nn.networks import DiffusionNet, PointMLP
 from torchfmap.shape import Shape, load_shape
 
@@ -37,11 +37,11 @@ def default_shape(path: str | None, synthetic: bool = False) -> Shape:
         files = sorted(glob.glob(FAUST_GLOB))
         path = files[0] if files else None
     if path is not None:
-        return load_shape(path, normalize_area=True, center=True)
+        return PreparedShape(load_shape(path)).shape  # unit area, centred
     import trimesh
 
     m = trimesh.creation.icosphere(subdivisions=5)
-    return Shape(np.asarray(m.vertices), np.asarray(m.faces), name="icosphere5").normalized()
+    return PreparedShape(Shape(np.asarray(m.vertices), np.asarray(m.faces), name="icosphere5")).shape
 
 
 def median_time(fn, runs: int) -> tuple[float, float]:

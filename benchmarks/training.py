@@ -124,7 +124,7 @@ def main() -> None:
 
         def soft(n_soft):
             def run():
-                m.hparams.n_soft = n_soft
+                m.config["n_soft"] = n_soft
                 fx, fy = fx0.clone().requires_grad_(), fy0.clone().requires_grad_()
                 C_xy, C_yx = m.fmaps(fx.detach(), fy.detach(), x, y)
                 s_xy, s_yx = m.soft_fmaps(fx, fy, x, y)
