@@ -37,10 +37,9 @@ from .features import axis_index, network_side, rotate_input
 from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import icp_refine, zoomout
-from .fmap.solve import descriptor_commutativity_operators, solve_fmap
+from .fmap.solve import solve_fmap
 from .learned import load_model, zoomout_size
 from .prepared import PreparedShape, ensure_bases, prepare
-from .sampling import farthest_point_sampling
 
 __all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICAL_DEFAULTS", "MODEL_DEFAULTS"]
 
@@ -111,8 +110,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     with_classical (also run the classical pipeline and keep the map closer to an isometry).
 
     Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
-    100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for a model), step (100 → 5
-    classical, 1 for a model), zoomout_samples (farthest-point samples per shape for the
+    100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for a model), step (5 on
+    both paths), zoomout_samples (farthest-point samples per shape for the
     intermediate ZoomOut iterations; ``None``: all vertices), icp_iters.
 
     cache: use the disk cache for bases and operators; verbose: print each stage and its time.
@@ -170,7 +169,7 @@ def _sample_sets(X: PreparedShape, Y: PreparedShape, n: int | None, device=None)
     """``(idx_x, idx_y)`` farthest-point samples of ``n`` vertices for sampled ZoomOut, or ``None``."""
     if n is None or n >= min(X.n_verts, Y.n_verts):
         return None
-    return tuple(torch.as_tensor(farthest_point_sampling(s.verts, n), device=device) for s in (X, Y))
+    return tuple(torch.as_tensor(s.samples(n), device=device) for s in (X, Y))
 
 
 def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Timer):
@@ -185,8 +184,7 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Tim
     ax, ay = bx0.project(dx), by0.project(dy)
     dcomm = orient = None
     if o["w_dcomm"] > 0:
-        dcomm = (descriptor_commutativity_operators(dx, bx0.evecs, bx0.mass),
-                 descriptor_commutativity_operators(dy, by0.evecs, by0.mass))
+        dcomm = (X.commutativity_operators(*spec, k_init), Y.commutativity_operators(*spec, k_init))
     if o["w_orient"] > 0 and X.faces is not None and Y.faces is not None:  # point clouds: no orientation term
         orient = (X.orientation_operators(*spec, k_init), Y.orientation_operators(*spec, k_init))
     tick("descriptors")

@@ -234,6 +234,29 @@ class PreparedShape:
                 self.verts, self.faces, self.descriptors(kind, n_descr, step, k_descr), self.basis(k).evecs)
         return self._memo[memo_key]
 
+    def commutativity_operators(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> "torch.Tensor":
+        """``[d, k, k]`` multiplication operators of the descriptors of :meth:`descriptors`
+        ``(kind, n_descr, step, k_descr)`` in the first ``k`` basis functions (descriptor
+        commutativity, :func:`torchfmap.fmap.descriptor_commutativity_operators`)."""
+        memo_key = ("commutativity", kind, n_descr, step, k_descr, k)
+        if memo_key not in self._memo:
+            from .fmap.solve import descriptor_commutativity_operators
+
+            b = self.basis(k)
+            self._memo[memo_key] = descriptor_commutativity_operators(
+                self.descriptors(kind, n_descr, step, k_descr), b.evecs, b.mass)
+        return self._memo[memo_key]
+
+    def samples(self, n: int) -> np.ndarray:
+        """``[n]`` vertex indices of a farthest-point sampling from vertex 0 (ZoomOut's
+        intermediate iterations run on them); the same every time."""
+        memo_key = ("samples", n)
+        if memo_key not in self._memo:
+            from .sampling import farthest_point_sampling
+
+            self._memo[memo_key] = farthest_point_sampling(self.verts, n)
+        return self._memo[memo_key]
+
     # --------------------------------------------------------------------- DiffusionNet operators
     def gradient_arrays(self, k_neighbors: int = 30) -> dict[str, np.ndarray]:
         """Tangent frames ``[n, 3, 3]`` and the gradient operators as COO arrays (``rows``, ``cols``,
