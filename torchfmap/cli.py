@@ -25,7 +25,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .defaults import CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, REFINE_DEFAULTS, resolve_options
+from .defaults import (CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, REFINE_DEFAULTS, classical_basis_size,
+                       resolve_options)
 
 __all__ = ["main", "read_map_file", "CLIError"]
 
@@ -265,11 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _basis_size(args: argparse.Namespace) -> int:
     """The basis the match will need, as far as it is known before torch loads (for a model, the
     size the shipped models need; a larger need is solved when the model is read)."""
-    refine = args.refine or "zoomout"
     if args.model is not None:
         return max(MODEL_BASIS_GUESS, args.k_final or 0)
-    k_init = args.k_init or CLASSICAL_DEFAULTS["k_init"]
-    return max(k_init, args.k_final or REFINE_DEFAULTS["classical"]["k_final"]) if refine == "zoomout" else k_init
+    return classical_basis_size(resolve_options(False, _match_kwargs(args)))
 
 
 def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:

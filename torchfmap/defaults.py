@@ -41,3 +41,9 @@ def resolve_options(with_model: bool, given: dict[str, Any]) -> dict[str, Any]:
     if int(opts["step"]) < 1:
         raise ValueError(f"step must be at least 1, got {opts['step']}")
     return opts
+
+
+def classical_basis_size(opts: dict[str, Any]) -> int:
+    """The eigenpairs the classical path needs with resolved options ``opts``: ZoomOut's final
+    size, or the solved map's size without ZoomOut."""
+    return int(opts["k_final"]) if opts["refine"] == "zoomout" else int(opts["k_init"])

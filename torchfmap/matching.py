@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .defaults import CLASSICAL_DEFAULTS, MODEL_DEFAULTS, REFINE_DEFAULTS, resolve_options
+from .defaults import CLASSICAL_DEFAULTS, MODEL_DEFAULTS, classical_basis_size, resolve_options
 from .features import axis_index, network_side, rotate_input
 from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.quality import orthogonality_error, select_pointmap
@@ -150,7 +150,7 @@ def _classical_sizes(o: dict[str, Any]) -> tuple[int, int]:
             raise ValueError(f"k_init {k_init} needs about {need / 2**30:.0f} GiB for the dense solve of the "
                              f"commutativity/orientation terms but this machine has {phys / 2**30:.0f} GiB; use a "
                              "smaller k_init (typically 20-60, ZoomOut grows the map) or w_dcomm = w_orient = 0")
-    return k_init, (int(o["k_final"]) if o["refine"] == "zoomout" else k_init)
+    return k_init, classical_basis_size(o)
 
 
 def _physical_memory() -> int | None:
@@ -223,8 +223,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     if rotations < 1 or (rotations > 1 and zoom is None):
         raise ValueError(f"rotations={rotations}: needs rotations >= 1, and rotations > 1 needs ZoomOut refinement "
                          "(the candidate orientations are compared after ZoomOut)")
-    k_classical = CLASSICAL_DEFAULTS["k_init"], REFINE_DEFAULTS["classical"]["k_final"]
-    k_all = max(k_eig, zoom or 0, max(k_classical) if o["with_classical"] else 0)
+    classical = resolve_options(False, {"zoomout_samples": o["zoomout_samples"]}) if o["with_classical"] else None
+    k_all = max(k_eig, zoom or 0, classical_basis_size(classical) if classical else 0)
     _check_sizes(k_all, "k_final" if k_all == zoom else "k_eig", X, Y)
     ensure_bases([X, Y], k_all)  # every size this match needs, solved once
     tick("bases")
@@ -255,10 +255,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         p2p = adjoint_fmap_to_pointmap(C, x["evecs"][0, :, :k], y["evecs"][0, :, :k])
     tick("refine" if zoom is not None else "pointmap")
     result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "model", tick.timings)
-    if o["with_classical"]:
-        defaults = {**CLASSICAL_DEFAULTS, **REFINE_DEFAULTS["classical"], "refine": "zoomout",
-                    "zoomout_samples": o["zoomout_samples"]}
-        C_c, p2p_c = _classical(X, Y, defaults, tick)
+    if classical is not None:
+        C_c, p2p_c = _classical(X, Y, classical, tick)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
         bx, by = X.basis(k_s), Y.basis(k_s)
         best, vals = select_pointmap([torch.as_tensor(result.p2p_s2t), p2p_c.cpu()], bx.evecs, by.evecs, by.mass)
