@@ -121,22 +121,27 @@ def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.n
     return arr
 
 
-
-def _write_map(path: str | os.PathLike, p2p: np.ndarray) -> None:
-    """Write a map file atomically (temporary file + rename)."""
+def _write_atomically(path: str | os.PathLike, write) -> None:
+    """``write(file)`` into a temporary file beside ``path``, then rename it to ``path``: an
+    interrupted run leaves the old file or none, never half a file."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    np.savetxt(tmp, np.asarray(p2p, dtype=np.int64), fmt="%d")
-    os.replace(tmp, out)
+    try:
+        with open(tmp, "wb") as fh:
+            write(fh)
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _write_map(path: str | os.PathLike, p2p: np.ndarray) -> None:
+    _write_atomically(path, lambda fh: np.savetxt(fh, np.asarray(p2p, dtype=np.int64), fmt="%d"))
 
 
 def _save_fmap(path: str, C) -> None:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp.npy")
-    np.save(tmp, C.detach().cpu().double().numpy())
-    os.replace(tmp, out)
+    _write_atomically(path, lambda fh: np.save(fh, C.detach().cpu().double().numpy()))
 
 
 # --------------------------------------------------------------------------------------------- parser

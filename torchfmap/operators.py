@@ -21,7 +21,8 @@ class ShapeLike(Protocol):
 
 
 def _label(shape: ShapeLike) -> str:
-    return getattr(shape, "path", None) or getattr(shape, "name", None) or "shape"
+    # Shape._label for a Shape (not imported: shape.py imports this module)
+    return shape._label() if hasattr(shape, "_label") else "shape"
 
 
 def face_areas(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -40,6 +40,7 @@ __all__ = ["PreparedShape", "prepare", "ensure_bases", "bases_in_background",
            "compute_basis", "compute_bases", "diffusion_operators"]
 
 _GRAD_VERSION = 1  # bump when the gradient construction changes (invalidates cached operators)
+_K_NEIGHBORS = 30  # gradient stencil of point clouds
 Arrays = tuple[np.ndarray, np.ndarray, np.ndarray]  # evals [k], evecs [n, k], lumped mass [n]
 
 
@@ -156,7 +157,7 @@ class PreparedShape:
         if not self.cache:
             return not gradients and not wks
         d = cache_dir(self.cache_dir)
-        if gradients and not (d / f"{self._gradient_entry(30)}.npz").exists():
+        if gradients and not (d / f"{self._gradient_entry(_K_NEIGHBORS)}.npz").exists():
             return False
         return not wks or (d / f"{self._wks_entry(wks, k)}.npz").exists()
 
@@ -258,7 +259,7 @@ class PreparedShape:
         return self._memo[memo_key]
 
     # --------------------------------------------------------------------- DiffusionNet operators
-    def gradient_arrays(self, k_neighbors: int = 30) -> dict[str, np.ndarray]:
+    def gradient_arrays(self, k_neighbors: int = _K_NEIGHBORS) -> dict[str, np.ndarray]:
         """Tangent frames ``[n, 3, 3]`` and the gradient operators as COO arrays (``rows``, ``cols``,
         ``vals_x``, ``vals_y``) of :func:`torchfmap.gradients.gradient_operators`, cached on disk."""
         memo_key = ("gradients", k_neighbors if self.faces is None else None)
@@ -281,7 +282,7 @@ class PreparedShape:
     def _wks_entry(self, n_wks: int, k: int) -> str:
         return f"{self.key}-wks{n_wks}-k{k}"
 
-    def diffusion_operators(self, k_eig: int, *, k_neighbors: int = 30, dtype: "torch.dtype | None" = None,
+    def diffusion_operators(self, k_eig: int, *, k_neighbors: int = _K_NEIGHBORS, dtype: "torch.dtype | None" = None,
                             device: "torch.device | str | None" = None) -> "DiffusionOperators":
         """What a DiffusionNet forward needs (:class:`~torchfmap.gradients.DiffusionOperators`):
         ``k_eig`` eigenpairs, frames and gradient operators, as tensors of ``dtype`` (default float32)."""
@@ -420,7 +421,7 @@ def compute_bases(shapes: Sequence[Shape], k: int, *, laplacian: str = "cotan", 
 
 
 def diffusion_operators(shape: Shape, k_eig: int = 128, cache: bool = True, cache_dir: str | os.PathLike | None = None,
-                        *, laplacian: str = "cotan", k_neighbors: int = 30, dtype: "torch.dtype | None" = None,
+                        *, laplacian: str = "cotan", k_neighbors: int = _K_NEIGHBORS, dtype: "torch.dtype | None" = None,
                         device: "torch.device | str | None" = None) -> "DiffusionOperators":
     """:meth:`PreparedShape.diffusion_operators` of ``shape`` as it is (no rescaling): ``mass`` ``[n]``,
     ``evals`` ``[k_eig]``, ``evecs`` ``[n, k_eig]``, sparse CSR ``gradX``/``gradY`` ``[n, n]``
