@@ -1,6 +1,6 @@
 """Shared fixtures: the real-data folder, an isolated cache directory, and small synthetic meshes.
 
-No test may write into the user's cache or into ``../shared``: a session-wide fixture points
+No test may write into the user's cache or into ``../shared``: a fixture for the whole test run points
 ``TORCHFMAP_CACHE`` at a temporary folder before anything runs, and ``tmp_cache`` gives a test its
 own empty one.
 """
@@ -21,9 +21,9 @@ FAUST_DIR = REPO_ROOT.parent / "shared" / "data" / "FAUST_r"
 
 @pytest.fixture(scope="session", autouse=True)
 def _isolated_cache_env(tmp_path_factory):
-    """Session-wide: any cache write (even from module-scoped fixtures) lands in a temporary folder."""
+    """For the whole test run: any cache write (even from module-scoped fixtures) lands in a temporary folder."""
     old = os.environ.get("TORCHFMAP_CACHE")
-    os.environ["TORCHFMAP_CACHE"] = str(tmp_path_factory.mktemp("torchfmap-cache-session"))
+    os.environ["TORCHFMAP_CACHE"] = str(tmp_path_factory.mktemp("torchfmap-cache-run"))
     yield
     if old is None:
         os.environ.pop("TORCHFMAP_CACHE", None)
