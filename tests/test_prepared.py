@@ -41,7 +41,7 @@ def test_basis_only_grows_and_the_cache_keeps_the_larger(tmp_cache, make_bumpy_s
     b10 = p.basis(10)
     b20 = p.basis(20)
     assert solves == [10, 20]
-    np.testing.assert_allclose(b20.evals[:10], b10.evals, rtol=1e-8)
+    np.testing.assert_allclose(b20.evals[:10], b10.evals, rtol=1e-8, atol=1e-9)  # λ_0 = 0 to rounding
     p.basis(15), p.basis(5)  # from memory
     fresh = PreparedShape(s)  # another process would see the same: the cache holds the 20
     assert fresh.basis(18).k == 18 and solves == [10, 20]

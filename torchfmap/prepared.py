@@ -51,6 +51,8 @@ class PreparedShape:
         shape: a mesh or point cloud, as loaded.
         normalize: centre at the area-weighted centroid and scale to unit area (what matching,
             evaluation and training use); ``False`` keeps the shape as it is.
+        scale: divide by this length instead of ``√area`` (with ``normalize``): a partial shape
+            prepared with its full shape's ``scale`` keeps its relative area.
         laplacian: ``"cotan"`` or ``"robust"`` (point clouds always use the robust Laplacian).
         cache: read and write the disk cache; cache_dir: its directory (default :func:`~torchfmap.cache_dir`).
 
@@ -61,14 +63,19 @@ class PreparedShape:
         key: the cache key of the normalised geometry and Laplacian.
     """
 
-    def __init__(self, shape: Shape, *, normalize: bool = True, laplacian: str = "cotan",
+    def __init__(self, shape: Shape, *, normalize: bool = True, scale: float | None = None, laplacian: str = "cotan",
                  cache: bool = True, cache_dir: str | os.PathLike | None = None) -> None:
         if laplacian not in ("cotan", "robust"):
             raise ValueError(f"unknown laplacian {laplacian!r} (expected 'cotan' or 'robust')")
         self.original = shape
         if normalize:
-            self.shape = shape.normalized(area=True, center=True)
-            self.scale = math.sqrt(shape.area())
+            centred = shape.normalized(area=False, center=True)
+            # A given scale keeps relative sizes: a partial shape prepared at its full shape's scale
+            # keeps its area fraction, which the partial solve reads.
+            self.scale = math.sqrt(shape.area()) if scale is None else float(scale)
+            if not (math.isfinite(self.scale) and self.scale > 0):
+                raise ValueError(f"{shape._label()}: scale must be a positive number, got {self.scale}")
+            self.shape = Shape(centred.verts / self.scale, centred.faces, shape.name, shape.path)
             self.center = (shape.verts - self.shape.verts * self.scale).mean(0)
         else:
             self.shape, self.scale, self.center = shape, 1.0, np.zeros(3)
