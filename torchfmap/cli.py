@@ -19,6 +19,7 @@ import os
 import re
 import sys
 import time
+import warnings
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Sequence
@@ -28,7 +29,7 @@ import numpy as np
 from .defaults import (CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, REFINE_DEFAULTS, classical_basis_size,
                        resolve_options)
 
-__all__ = ["main", "read_map_file", "CLIError"]
+__all__ = ["main", "read_map_file", "read_landmarks_file", "CLIError"]
 
 PROG = "torchfmap"
 MESH_SUFFIXES = (".off", ".ply", ".obj")
@@ -119,6 +120,30 @@ def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.n
             f"(first: line {i + 1} holds {int(arr[i])}; indices are 0-based)"
         )
     return arr
+
+
+def read_landmarks_file(path: str | os.PathLike) -> np.ndarray:
+    """``[L, 2]`` int64 ``(source vertex, target vertex)`` pairs from a file of ``i j`` lines
+    (0-based; ``#`` comments and blank lines ignored). Ranges and repeats are checked against the
+    shapes by :func:`torchfmap.prepared.landmark_vertices`."""
+    p = Path(path)
+    if not p.is_file():
+        raise CLIError(f"{p}: no such landmarks file")
+    rows = []
+    for lineno, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        tok = line.split("#", 1)[0].split()
+        if not tok:
+            continue
+        try:
+            if len(tok) != 2:
+                raise ValueError
+            rows.append((int(tok[0]), int(tok[1])))
+        except ValueError:
+            shown = line.strip() if len(line.strip()) <= 40 else line.strip()[:37] + "..."
+            raise CLIError(f"{p}:{lineno}: expected 'i j' (a source and a target vertex index), got {shown!r}") from None
+    if not rows:
+        raise CLIError(f"{p}: no landmarks")
+    return np.asarray(rows, dtype=np.int64)
 
 
 def _write_atomically(path: str | os.PathLike, write) -> None:
@@ -226,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="MAP.txt|OUT_DIR", help="map file to write (a folder with --pairs)")
     p.add_argument("--pairs", default=None, metavar="FILE",
                    help="match every 'SOURCE TARGET' line of FILE (paths relative to the current folder, else to FILE's)")
+    p.add_argument("--landmarks", default=None, metavar="LM.txt",
+                   help="known correspondences, one 'i j' per line: SOURCE vertex i corresponds to TARGET vertex j "
+                        "(0-based); used as descriptors and constraints of the solve and kept through ZoomOut")
     p.add_argument("--save-fmap", default=None, metavar="C.npy",
                    help="also write the functional map: a [k, k] float64 matrix taking spectral coefficients of a "
                         "function on TARGET to those of its pull-back on SOURCE (a_source = C a_target), in the "
@@ -289,9 +317,9 @@ def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
         model = None if args.model is None else load_model(args.model)
     kwargs = _match_kwargs(args)
 
-    def run(source, target):
+    def run(source, target, **extra):
         try:
-            return match(source, target, model, cache=not args.no_cache, **kwargs)
+            return match(source, target, model, cache=not args.no_cache, **kwargs, **extra)
         except ValueError as exc:
             raise CLIError(_as_flags(_one_line(exc))) from None
 
@@ -306,13 +334,25 @@ def cmd_match(args: argparse.Namespace) -> int:
         raise CLIError("match needs SOURCE and TARGET, or --pairs FILE")
     t_all = time.perf_counter()
     source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache)
+    landmarks = None
+    if args.landmarks is not None:
+        from .prepared import landmark_vertices
+
+        landmarks = read_landmarks_file(args.landmarks)
+        try:
+            landmark_vertices(landmarks, source, target)
+        except ValueError as exc:
+            raise CLIError(f"{args.landmarks}: {_one_line(exc)}") from None
     t_load = time.perf_counter() - t_all
-    print(f"source {args.source}: {source.n_verts} vertices, {source.shape.n_faces} faces")
-    print(f"target {args.target}: {target.n_verts} vertices, {target.shape.n_faces} faces")
+    for what, path, s in (("source", args.source, source), ("target", args.target, target)):
+        kept = "" if s.n_verts == s.n_original else f" (solved on {s.n_verts} of them)"
+        print(f"{what} {path}: {s.n_original} vertices{kept}, {s.shape.n_faces} faces")
+    if landmarks is not None:
+        print(f"landmarks {args.landmarks}: {landmarks.shape[0]} pairs")
     t0 = time.perf_counter()
     run = _matcher(args, (source, target))
     t_import = time.perf_counter() - t0
-    res = run(source, target)
+    res = run(source, target, **({} if landmarks is None else {"landmarks": landmarks}))
     if res.scores:
         print("  candidates (||C^T C - I||, smaller is kept): "
               + ", ".join(f"{k} {v:.3f}" for k, v in res.scores.items()) + f" -> kept {res.method}")
@@ -327,7 +367,7 @@ def cmd_match(args: argparse.Namespace) -> int:
     print(f"  {'total':<12s} {_fmt_s(time.perf_counter() - t_all):>10s}")
     hit = np.unique(res.p2p_s2t).size
     print(f"wrote {args.output}: {res.p2p_s2t.shape[0]} lines (target vertex of each source vertex; "
-          f"{hit} of {target.n_verts} target vertices hit; {res.method})")
+          f"{hit} of {target.n_original} target vertices hit; {res.method})")
     if args.save_fmap:
         print(f"wrote {args.save_fmap}: {tuple(res.fmap_t2s.shape)} functional map, target coefficients -> source coefficients")
     return 0
@@ -366,6 +406,8 @@ def _match_pairs(args: argparse.Namespace) -> int:
         raise CLIError("give SOURCE TARGET or --pairs FILE, not both")
     if args.save_fmap:
         raise CLIError("--save-fmap writes one matrix; it does not apply to --pairs")
+    if args.landmarks:
+        raise CLIError("--landmarks holds vertices of one pair; it does not apply to --pairs")
     pair_list = _read_pair_list(args.pairs)
     out_dir = Path(args.output)
     if out_dir.exists() and not out_dir.is_dir():
@@ -403,7 +445,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     for p in (args.source, args.target):
         if not Path(p).exists():
             raise CLIError(f"{p}: no such file")
-    source, target = load_shape(args.source), load_shape(args.target)
+    source, target = load_shape(args.source, validate=False), load_shape(args.target, validate=False)
     p2p = read_map_file(args.map, source.n_verts, target.n_verts)
     title = args.title if args.title is not None else f"{source.name} -> {target.name}"
     render_correspondence(source, target, p2p, args.output, title=title, up=args.up, azimuth=args.azimuth)
@@ -574,7 +616,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 raise CLIError(f"{maps / f'{a}__{b}.txt'}: no such map file (maps are named SOURCE__TARGET.txt)")
 
         def mapper(source, target, sname, tname):
-            return read_map_file(maps / f"{sname}__{tname}.txt", source.n_verts, target.n_verts)
+            return read_map_file(maps / f"{sname}__{tname}.txt", source.n_original, target.n_original)
     else:
         run = None
 
@@ -610,6 +652,12 @@ _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_matc
              "render": cmd_render}
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one ``torchfmap: warning:`` line on stderr (a repaired mesh says what was done)."""
+    sys.stdout.flush()
+    print(f"{PROG}: warning: {' '.join(str(message).split())}", file=sys.stderr, flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``torchfmap`` command line; returns the exit status (0 ok, 2 user error)."""
     parser = build_parser()
@@ -618,7 +666,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help, --version and usage errors (argparse already printed)
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
-        return _COMMANDS[args.command](args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return _COMMANDS[args.command](args)
     except (ValueError, OSError) as exc:  # CLIError and ShapeError are ValueErrors; FileNotFoundError an OSError
         sys.stdout.flush()
         print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)

@@ -185,7 +185,9 @@ def evaluate_dataset(root: str | Path, pairs: Sequence[tuple[str, str]], mapper:
     root = Path(root)
     has_corr = (root / "corres").is_dir()
     names = sorted({n for pr in pairs for n in pr})
-    ds = ShapeDataset(root, names=names, shape_dir=shapes_dir, same_connectivity=not has_corr, cache=True)
+    # PreparedShape repairs what scanners give (components, degenerate faces): no strict validation here.
+    ds = ShapeDataset(root, names=names, shape_dir=shapes_dir, same_connectivity=not has_corr, validate=False,
+                      cache=True)
     prepared: dict[str, PreparedShape] = {}
 
     def get(name: str) -> PreparedShape:

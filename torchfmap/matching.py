@@ -33,15 +33,21 @@ import numpy as np
 import torch
 
 from .defaults import CLASSICAL_DEFAULTS, MODEL_DEFAULTS, classical_basis_size, resolve_options
+from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input
 from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import icp_refine, zoomout
 from .fmap.solve import solve_fmap
 from .learned import load_model, zoomout_size
-from .prepared import PreparedShape, ensure_bases, prepare
+from .prepared import PreparedShape, ensure_bases, landmark_vertices, prepare
 
 __all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICAL_DEFAULTS", "MODEL_DEFAULTS"]
+
+#: Landmarks: wave-kernel energies per landmark descriptor, and the (relative) weight of the
+#: pointwise constraints in the solve, one landmark weighing like one descriptor.
+LANDMARK_ENERGIES = 16
+LANDMARK_WEIGHT = 0.3
 
 
 
@@ -87,7 +93,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
           finetune_lr: float | None = None, rotations: int | None = None, up_axis: int | str | None = None,
           with_classical: bool | None = None, refine: str | None = None, k_final: int | str | None = None,
           step: int | None = None, zoomout_samples: int | None = 1500, icp_iters: int | None = None,
-          cache: bool = True, verbose: bool = False) -> MatchResult:
+          landmarks: Any = None, cache: bool = True, verbose: bool = False) -> MatchResult:
     """Match ``source`` to ``target``: for each source vertex, its target vertex.
 
     Args:
@@ -114,6 +120,17 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     both paths), zoomout_samples (farthest-point samples per shape for the
     intermediate ZoomOut iterations; ``None``: all vertices), icp_iters.
 
+    landmarks: ``[L, 2]`` integer pairs ``(i, j)``: source vertex ``i`` corresponds to target
+        vertex ``j`` (0-based, vertices as given). On the classical path they add landmark wave
+        kernels to the descriptors and pointwise constraints to the solve; on both paths ZoomOut
+        keeps them (``p2p_s2t[i] = j``). Out-of-range or repeated vertices raise ``ValueError``.
+
+    Shapes as scanners and remeshers give them are repaired when prepared (duplicate vertices
+    merged, degenerate faces dropped, several components solved on the largest, the robust
+    Laplacian for non-manifold edges; one :class:`~torchfmap.shape.ShapeWarning` says what was
+    done); the point map still has one entry per source vertex as given, a vertex of a dropped
+    piece following its nearest kept vertex.
+
     cache: use the disk cache for bases and operators; verbose: print each stage and its time.
 
     Returns:
@@ -128,10 +145,17 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     # X = target, Y = source: p2p_yx is then "for each source vertex, its target vertex".
     X, Y = prepare(target, cache=cache), prepare(source, cache=cache)
     tick("prepare")
+    lm = None if landmarks is None else landmark_vertices(landmarks, Y, X)
     if model is None:
-        C, p2p = _classical(X, Y, o, tick)
-        return MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "classical", tick.timings)
-    return _learned(X, Y, load_model(model), o, tick)
+        C, p2p = _classical(X, Y, o, tick, lm)
+        res = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "classical", tick.timings)
+    else:
+        res = _learned(X, Y, load_model(model), o, tick, lm)
+    res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]  # every vertex as given (identity for clean shapes)
+    if landmarks is not None:
+        given = np.asarray(landmarks, dtype=np.int64)
+        res.p2p_s2t[given[:, 0]] = given[:, 1]
+    return res
 
 
 def _classical_sizes(o: dict[str, Any]) -> tuple[int, int]:
@@ -172,8 +196,17 @@ def _sample_sets(X: PreparedShape, Y: PreparedShape, n: int | None, device=None)
     return tuple(torch.as_tensor(s.samples(n), device=device) for s in (X, Y))
 
 
-def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Timer):
-    """``(C [k, k], p2p [n_y])`` of the classical pipeline (float64)."""
+def _landmark_descriptors(s: PreparedShape, idx: np.ndarray, k: int) -> torch.Tensor:
+    """``[n, L·E]`` wave kernels centred at the landmarks ``idx``, each column of unit M-norm."""
+    b = s.basis(k)
+    d = landmark_wks(b.evals, b.evecs, torch.as_tensor(idx), n_energies=LANDMARK_ENERGIES)
+    return d / torch.sqrt((b.mass[:, None] * d**2).sum(0)).clamp_min(torch.finfo(d.dtype).tiny)
+
+
+def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Timer,
+               lm: tuple[np.ndarray, np.ndarray] | None = None):
+    """``(C [k, k], p2p [n_y])`` of the classical pipeline (float64); ``lm``: landmark vertices
+    ``(on Y, on X)`` of the prepared shapes."""
     k_init, k_basis = _classical_sizes(o)
     _check_sizes(k_basis, "k_final" if k_basis > k_init else "k_init", X, Y)
     ensure_bases([X, Y], k_basis)
@@ -181,6 +214,11 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Tim
     bx0, by0 = X.basis(k_init), Y.basis(k_init)
     spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), k_basis)
     dx, dy = X.descriptors(*spec), Y.descriptors(*spec)
+    points = None
+    if lm is not None:
+        dx = torch.cat([dx, _landmark_descriptors(X, lm[1], k_basis)], 1)
+        dy = torch.cat([dy, _landmark_descriptors(Y, lm[0], k_basis)], 1)
+        points = (bx0.evecs[torch.as_tensor(lm[1])], by0.evecs[torch.as_tensor(lm[0])])
     ax, ay = bx0.project(dx), by0.project(dy)
     dcomm = orient = None
     if o["w_dcomm"] > 0:
@@ -189,12 +227,14 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Tim
         orient = (X.orientation_operators(*spec, k_init), Y.orientation_operators(*spec, k_init))
     tick("descriptors")
     C = solve_fmap(ax, ay, bx0.evals, by0.evals, w_desc=o["w_desc"], w_lap=o["w_lap"], mask=o["mask"],
-                   w_dcomm=o["w_dcomm"], dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient)
+                   w_dcomm=o["w_dcomm"], dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient,
+                   w_points=LANDMARK_WEIGHT, points=points)
     tick("solve")
+    held = None if lm is None else (torch.as_tensor(lm[1]), torch.as_tensor(lm[0]))
     if o["refine"] == "zoomout":
         bx, by = X.basis(k_basis), Y.basis(k_basis)
         C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_basis, int(o["step"]),
-                         samples=_sample_sets(X, Y, o["zoomout_samples"]), return_p2p=True)
+                         samples=_sample_sets(X, Y, o["zoomout_samples"]), landmarks=held, return_p2p=True)
     elif o["refine"] == "icp":
         C = icp_refine(C, bx0.evecs, by0.evecs, int(o["icp_iters"]))
         p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
@@ -206,7 +246,8 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Tim
     return C, p2p
 
 
-def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: _Timer) -> MatchResult:
+def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: _Timer,
+             lm: tuple[np.ndarray, np.ndarray] | None = None) -> MatchResult:
     cfg = net.config
     k, k_eig = int(cfg["k"] if o["k"] is None else o["k"]), int(cfg["k_eig"])
     if not 1 <= k <= k_eig:
@@ -247,8 +288,9 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     if zoom is not None:
         bx, by = X.basis(zoom, dtype=dtype, device=device), Y.basis(zoom, dtype=dtype, device=device)
         samples = _sample_sets(X, Y, o["zoomout_samples"], device=device)
+        held = None if lm is None else (torch.as_tensor(lm[1], device=device), torch.as_tensor(lm[0], device=device))
         refined = [zoomout(c, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
-                           return_p2p=True) for c in candidates]
+                           landmarks=held, return_p2p=True) for c in candidates]
         best = 0 if len(refined) == 1 else select_pointmap([p for _, p in refined], bx.evecs, by.evecs, by.mass)[0]
         C, p2p = refined[best]
     else:
@@ -256,7 +298,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     tick("refine" if zoom is not None else "pointmap")
     result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "model", tick.timings)
     if classical is not None:
-        C_c, p2p_c = _classical(X, Y, classical, tick)
+        C_c, p2p_c = _classical(X, Y, classical, tick, lm)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
         bx, by = X.basis(k_s), Y.basis(k_s)
         best, vals = select_pointmap([torch.as_tensor(result.p2p_s2t), p2p_c.cpu()], bx.evecs, by.evecs, by.mass)

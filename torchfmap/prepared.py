@@ -18,6 +18,7 @@ import contextlib
 import hashlib
 import math
 import os
+import warnings
 from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -28,7 +29,7 @@ from .cache import cache_dir, cache_key, load_entry, save_entry
 from .eigensolver import eigsh_smallest
 from .operators import laplacian_and_mass
 from .parallel import can_fork, forked, single_threaded_blas
-from .shape import Shape, load_shape
+from .shape import Shape, ShapeWarning, clean_shape, load_shape
 
 if TYPE_CHECKING:  # annotations only: torch is imported where tensors are made
     import torch
@@ -37,7 +38,7 @@ if TYPE_CHECKING:  # annotations only: torch is imported where tensors are made
     from .spectral import SpectralBasis
 
 __all__ = ["PreparedShape", "prepare", "ensure_bases", "bases_in_background",
-           "compute_basis", "compute_bases", "diffusion_operators"]
+           "compute_basis", "compute_bases", "diffusion_operators", "landmark_vertices"]
 
 _GRAD_VERSION = 1  # bump when the gradient construction changes (invalidates cached operators)
 _K_NEIGHBORS = 30  # gradient stencil of point clouds
@@ -56,29 +57,50 @@ class PreparedShape:
         laplacian: ``"cotan"`` or ``"robust"`` (point clouds always use the robust Laplacian).
         cache: read and write the disk cache; cache_dir: its directory (default :func:`~torchfmap.cache_dir`).
 
+        clean: repair the shape first (:func:`~torchfmap.shape.clean_shape`: duplicate vertices
+            merged, degenerate faces dropped, the spectral problem solved on the largest connected
+            component, or on every component above ``min_component_area`` of the area, and the
+            robust Laplacian where edges are non-manifold), with one :class:`~torchfmap.shape.ShapeWarning`
+            saying what was done. Results for the user (the matcher's point maps) are given for
+            every original vertex through ``to_core`` / ``from_core``.
+
     Attributes:
-        shape: the normalised :class:`~torchfmap.Shape` (vertex order unchanged).
+        shape: the normalised, cleaned :class:`~torchfmap.Shape` (vertex order unchanged among
+            the vertices it keeps); every operator, basis and feature lives on it.
         original: the shape as given.
+        to_core: ``[n_original]`` the vertex of ``shape`` standing for each original vertex;
+            from_core: ``[n_verts]`` the original index of each vertex of ``shape``.
         center, scale: ``shape.verts = (original.verts − center) / scale`` (``[3]``, units of the file).
         key: the cache key of the normalised geometry and Laplacian.
     """
 
     def __init__(self, shape: Shape, *, normalize: bool = True, scale: float | None = None, laplacian: str = "cotan",
-                 cache: bool = True, cache_dir: str | os.PathLike | None = None) -> None:
+                 clean: bool = True, min_component_area: float | None = None, cache: bool = True,
+                 cache_dir: str | os.PathLike | None = None) -> None:
         if laplacian not in ("cotan", "robust"):
             raise ValueError(f"unknown laplacian {laplacian!r} (expected 'cotan' or 'robust')")
         self.original = shape
+        if clean:
+            cleaned = clean_shape(shape, min_component_area=min_component_area)
+            if cleaned.notes:
+                warnings.warn(f"{shape._label()}: " + "; ".join(cleaned.notes), ShapeWarning, stacklevel=2)
+            work, self.to_core, self.from_core = cleaned.core, cleaned.to_core, cleaned.from_core
+            if cleaned.non_manifold:
+                laplacian = "robust"
+        else:
+            work, self.to_core = shape, np.arange(shape.n_verts)
+            self.from_core = self.to_core
         if normalize:
-            centred = shape.normalized(area=False, center=True)
+            centred = work.normalized(area=False, center=True)
             # A given scale keeps relative sizes: a partial shape prepared at its full shape's scale
             # keeps its area fraction, which the partial solve reads.
-            self.scale = math.sqrt(shape.area()) if scale is None else float(scale)
+            self.scale = math.sqrt(work.area()) if scale is None else float(scale)
             if not (math.isfinite(self.scale) and self.scale > 0):
                 raise ValueError(f"{shape._label()}: scale must be a positive number, got {self.scale}")
             self.shape = Shape(centred.verts / self.scale, centred.faces, shape.name, shape.path)
-            self.center = (shape.verts - self.shape.verts * self.scale).mean(0)
+            self.center = (work.verts - self.shape.verts * self.scale).mean(0)
         else:
-            self.shape, self.scale, self.center = shape, 1.0, np.zeros(3)
+            self.shape, self.scale, self.center = work, 1.0, np.zeros(3)
         self.laplacian, self.cache, self.cache_dir = laplacian, cache, cache_dir
         self.key = cache_key("shape", self.shape.verts, self.shape.faces, {"laplacian": laplacian})
         self._operators: tuple[sp.csr_matrix, np.ndarray] | None = None
@@ -87,8 +109,9 @@ class PreparedShape:
 
     @classmethod
     def load(cls, path: str | os.PathLike, **kwargs: Any) -> "PreparedShape":
-        """Load a shape file (see :func:`~torchfmap.load_shape`) and prepare it."""
-        return cls(load_shape(path), **kwargs)
+        """Load a shape file (see :func:`~torchfmap.load_shape`) and prepare it (cleaned unless
+        ``clean=False``, which validates it strictly instead)."""
+        return cls(load_shape(path, validate=not kwargs.get("clean", True)), **kwargs)
 
     # ------------------------------------------------------------------------------ geometry
     @property
@@ -102,7 +125,13 @@ class PreparedShape:
 
     @property
     def n_verts(self) -> int:
+        """Vertices of the prepared (cleaned) shape."""
         return self.shape.n_verts
+
+    @property
+    def n_original(self) -> int:
+        """Vertices of the shape as given (the length of a point map for the user)."""
+        return self.original.n_verts
 
     @property
     def verts(self) -> np.ndarray:
@@ -318,6 +347,35 @@ def prepare(shape: "Shape | PreparedShape | str | os.PathLike", **kwargs: Any) -
     return PreparedShape.load(shape, **kwargs)
 
 
+def landmark_vertices(landmarks: Any, source: PreparedShape, target: PreparedShape) -> tuple[np.ndarray, np.ndarray]:
+    """``(i [L], j [L])`` landmark vertices of the prepared source and target from ``[L, 2]``
+    pairs of original vertex indices, after checking them (``ValueError`` naming the first
+    out-of-range or repeated vertex)."""
+    lm = np.asarray(landmarks)
+    if lm.ndim != 2 or lm.shape[1] != 2 or lm.shape[0] == 0:
+        raise ValueError(f"landmarks must be [L, 2] pairs (source vertex, target vertex), got shape {list(lm.shape)}")
+    if not np.issubdtype(lm.dtype, np.integer):
+        if not np.all(np.isfinite(lm)) or np.any(lm != np.round(lm)):
+            raise ValueError("landmarks must be integer vertex indices")
+        lm = lm.astype(np.int64)
+    for col, (what, shape) in enumerate((("source", source), ("target", target))):
+        idx = lm[:, col]
+        bad = (idx < 0) | (idx >= shape.n_original)
+        if bad.any():
+            r = int(np.argmax(bad))
+            raise ValueError(f"landmark {r + 1} ({lm[r, 0]} {lm[r, 1]}): {what} vertex {idx[r]} is out of range for "
+                             f"{shape.label} ({shape.n_original} vertices, indices are 0-based)")
+        core = shape.to_core[idx]
+        _, first, counts = np.unique(core, return_index=True, return_counts=True)
+        if (counts > 1).any():
+            dup = core[first[np.argmax(counts > 1)]]
+            rows = np.flatnonzero(core == dup)[:2] + 1
+            same = "is repeated" if idx[rows[0] - 1] == idx[rows[1] - 1] else "and another stand for one vertex"
+            raise ValueError(f"landmarks {rows[0]} and {rows[1]}: {what} vertex {idx[rows[0] - 1]} {same} "
+                             f"(each landmark needs its own {what} vertex)")
+    return source.to_core[lm[:, 0]], target.to_core[lm[:, 1]]
+
+
 def _solve(shape: PreparedShape, k: int, mass: str = "lumped", potential: np.ndarray | None = None,
            workers: int | None = None) -> Arrays:
     """Solve ``k`` pairs of ``shape`` (no cache): what a forked child runs."""
@@ -412,7 +470,7 @@ def compute_basis(
     Returns:
         :class:`~torchfmap.SpectralBasis` with ``evals`` ``[k]``, ``evecs`` ``[n, k]``, ``mass`` ``[n]``.
     """
-    p = PreparedShape(shape, normalize=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir)
+    p = PreparedShape(shape, normalize=False, clean=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir)
     return p.basis(k, mass=mass, potential=potential, dtype=dtype, device=device)
 
 
@@ -421,7 +479,8 @@ def compute_bases(shapes: Sequence[Shape], k: int, *, laplacian: str = "cotan", 
                   cache_dir: str | os.PathLike | None = None) -> list["SpectralBasis"]:
     """:func:`compute_basis` of each shape (lumped mass), two shapes at a time where possible
     (:func:`ensure_bases`). Returns one :class:`~torchfmap.SpectralBasis` per shape, in order."""
-    prepared = [PreparedShape(s, normalize=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir) for s in shapes]
+    prepared = [PreparedShape(s, normalize=False, clean=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir)
+                for s in shapes]
     by_key = {p.key: p for p in prepared}  # a shape given twice is one prepared shape
     ensure_bases(list(by_key.values()), k)
     return [by_key[p.key].basis(k, dtype=dtype, device=device) for p in prepared]
@@ -433,5 +492,5 @@ def diffusion_operators(shape: Shape, k_eig: int = 128, cache: bool = True, cach
     """:meth:`PreparedShape.diffusion_operators` of ``shape`` as it is (no rescaling): ``mass`` ``[n]``,
     ``evals`` ``[k_eig]``, ``evecs`` ``[n, k_eig]``, sparse CSR ``gradX``/``gradY`` ``[n, n]``
     (units 1/length), ``frames`` ``[n, 3, 3]``; float32 by default."""
-    p = PreparedShape(shape, normalize=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir)
+    p = PreparedShape(shape, normalize=False, clean=False, laplacian=laplacian, cache=cache, cache_dir=cache_dir)
     return p.diffusion_operators(k_eig, k_neighbors=k_neighbors, dtype=dtype, device=device)

@@ -16,7 +16,8 @@ from scipy.sparse.csgraph import connected_components
 from .errors import ShapeError
 from .operators import laplacian_and_mass
 
-__all__ = ["Shape", "ShapeError", "load_shape", "save_shape", "validate_shape"]
+__all__ = ["Shape", "ShapeError", "ShapeWarning", "CleanedShape", "clean_shape", "load_shape", "save_shape",
+           "validate_shape"]
 
 MESH_SUFFIXES = {".off", ".ply", ".obj", ".stl"}
 CLOUD_SUFFIXES = {".xyz", ".txt", ".pts"}
@@ -87,21 +88,27 @@ class Shape:
         return self.path or self.name or "shape"
 
 
-def _count_components(n: int, faces: np.ndarray) -> int:
+class ShapeWarning(UserWarning):
+    """A shape was repaired or reduced to be usable (duplicate vertices merged, degenerate faces
+    dropped, small components carried by nearest neighbour, …); the message says what was done."""
+
+
+def _components(n: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
+    """``(count, label [n])`` of the connected components of a mesh's vertices (through its faces)."""
     rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
     cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
     adj = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
-    return int(connected_components(adj, directed=False)[0])
+    count, labels = connected_components(adj, directed=False)
+    return int(count), labels
 
 
-def validate_shape(shape: Shape, *, allow_components: bool = False, allow_boundary: bool = True) -> None:
-    """Raise :class:`ShapeError` naming the first problem found.
+def _count_components(n: int, faces: np.ndarray) -> int:
+    return _components(n, faces)[0]
 
-    Checks: at least 3 vertices, finite coordinates, face indices in ``[0, n)``, no repeated index in
-    a face, no zero-area face, no edge shared by more than two faces, no vertex outside every face,
-    and a single connected component (several components give several zero eigenvalues; pass
-    ``allow_components=True`` to accept them with a warning).
-    """
+
+def _check_usable(shape: Shape) -> None:
+    """Raise :class:`ShapeError` on what no repair can fix: wrong array shapes, fewer than 3
+    vertices, non-finite coordinates, face indices out of range."""
     label = shape._label()
     v, f = shape.verts, shape.faces
     if v.ndim != 2 or v.shape[1] != 3:
@@ -123,6 +130,163 @@ def validate_shape(shape: Shape, *, allow_components: bool = False, allow_bounda
         raise ShapeError(
             f"{label}: face {i} has vertex index {f[i].tolist()} out of range for {n} vertices"
         )
+
+
+def _zero_area(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``[m]`` bool: faces whose area is zero to rounding (relative to the bounding box)."""
+    from .operators import face_areas
+
+    return face_areas(verts, faces) <= 1e-14 * np.ptp(verts, axis=0).max() ** 2
+
+
+def _non_manifold_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(edges [e, 2], face counts [e])`` of the edges shared by more than two faces."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    return uniq[counts > 2], counts[counts > 2]
+
+
+@dataclass
+class CleanedShape:
+    """A shape reduced to what the spectral problem can be solved on (:func:`clean_shape`).
+
+    Attributes:
+        core: the cleaned :class:`Shape` (its vertices keep the original order among themselves).
+        to_core: ``[n_original]`` int64: the core vertex standing for each original vertex (itself,
+            the vertex a duplicate was merged into, or for a vertex of a dropped piece the nearest
+            core vertex in space).
+        from_core: ``[n_core]`` int64: the original index of each core vertex.
+        non_manifold: the core has edges shared by more than two faces (use the robust Laplacian).
+        notes: what was done, in words (empty when the shape was used as it is).
+    """
+
+    core: Shape
+    to_core: np.ndarray
+    from_core: np.ndarray
+    non_manifold: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def changed(self) -> bool:
+        return self.from_core.shape[0] != self.to_core.shape[0] or bool(self.notes)
+
+
+def clean_shape(shape: Shape, *, min_component_area: float | None = None) -> CleanedShape:
+    """Repair a mesh or point cloud as scanners and remeshers give them, keeping track of every
+    original vertex.
+
+    Merges duplicate vertices (equal coordinates) unless that would make edges non-manifold, drops faces that repeat a vertex, have zero
+    area or repeat another face, and keeps the main connected component (the largest by area), or
+    with ``min_component_area`` every component holding at least that fraction of the area (each
+    extra component adds a zero eigenvalue). Vertices of dropped pieces and vertices in no face
+    are carried by the nearest kept vertex in space. Non-manifold edges are kept and flagged (the
+    robust Laplacian of Sharp & Crane 2020 handles them). Nothing here reorders vertices.
+
+    Args:
+        shape: a loaded shape (:func:`load_shape` with ``validate=False`` is enough).
+        min_component_area: fraction in ``(0, 1]`` of the total area a component needs to be kept
+            besides the largest (default: the largest only).
+
+    Returns:
+        :class:`CleanedShape`; ``notes`` say what changed, in one clause each.
+
+    Raises:
+        ShapeError: for input no repair can fix (non-finite coordinates, bad indices, too few
+            vertices, no face of positive area).
+    """
+    _check_usable(shape)
+    label = shape._label()
+    v, f = shape.verts, shape.faces
+    n = v.shape[0]
+    notes: list[str] = []
+    uniq, first, rep = np.unique(v, axis=0, return_index=True, return_inverse=True)
+    canon = first[rep.ravel()]  # each vertex → the first vertex with its coordinates
+    if f is None:
+        if uniq.shape[0] < n:
+            notes.append(f"merged {n - uniq.shape[0]} duplicate points")
+        keep = np.sort(first)
+        if keep.shape[0] < 3:
+            raise ShapeError(f"{label}: has {keep.shape[0]} distinct points, needs at least 3")
+        return _cleaned(shape, keep, None, canon, notes, False)
+    if uniq.shape[0] < n:
+        # Duplicates join a triangle soup back into one surface; but where they are the two sides
+        # of a seam that the faces already keep apart (FAUST_r has a few), merging would glue the
+        # surface into non-manifold edges: they are then left as they are.
+        if _non_manifold_edges(canon[f])[0].shape[0] > _non_manifold_edges(f)[0].shape[0]:
+            canon = np.arange(n)
+        else:
+            notes.append(f"merged {n - uniq.shape[0]} duplicate vertices")
+    f = canon[f]
+    degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    degenerate |= _zero_area(v, f)
+    _, first_face = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    repeated = np.ones(f.shape[0], bool)
+    repeated[first_face] = False
+    repeated &= ~degenerate
+    if degenerate.any():
+        notes.append(f"dropped {int(degenerate.sum())} faces of zero area")
+    if repeated.any():
+        notes.append(f"dropped {int(repeated.sum())} repeated faces")
+    f = f[~degenerate & ~repeated]
+    if f.shape[0] == 0:
+        raise ShapeError(f"{label}: no face has positive area")
+    count, labels = _components(n, f)
+    from .operators import face_areas
+
+    comp_area = np.bincount(labels[f[:, 0]], weights=face_areas(v, f), minlength=count)
+    kept_comp = np.zeros(count, bool)
+    kept_comp[np.argmax(comp_area)] = True
+    if min_component_area is not None:
+        if not 0 < min_component_area <= 1:
+            raise ValueError(f"min_component_area must lie in (0, 1], got {min_component_area}")
+        kept_comp |= comp_area >= min_component_area * comp_area.sum()
+    in_face = np.zeros(n, bool)
+    in_face[f.ravel()] = True
+    n_pieces = int((comp_area > 0).sum())
+    if n_pieces > 1:
+        share = comp_area[kept_comp].sum() / comp_area.sum()
+        notes.append(f"{n_pieces} connected components: solved on {'the largest' if kept_comp.sum() == 1 else f'{int(kept_comp.sum())} of them'}"
+                     f" ({100 * share:.1f} % of the area)")
+    keep = np.flatnonzero(in_face & kept_comp[labels])
+    f = f[kept_comp[labels[f[:, 0]]]]
+    carried = int(n - keep.shape[0] - (n - np.unique(canon).shape[0]))
+    if carried:
+        notes.append(f"{carried} vertices outside it carried by their nearest vertex on it")
+    nm_edges, _ = _non_manifold_edges(f)
+    if nm_edges.shape[0]:
+        notes.append(f"{nm_edges.shape[0]} non-manifold edges: robust Laplacian")
+    return _cleaned(shape, keep, f, canon, notes, bool(nm_edges.shape[0]))
+
+
+def _cleaned(shape: Shape, keep: np.ndarray, faces: np.ndarray | None, canon: np.ndarray, notes: list[str],
+             non_manifold: bool) -> CleanedShape:
+    n = shape.n_verts
+    index = np.full(n, -1, dtype=np.int64)
+    index[keep] = np.arange(keep.shape[0])
+    to_core = index[canon]
+    lost = np.flatnonzero(to_core < 0)
+    if lost.size:
+        from scipy.spatial import cKDTree
+
+        to_core[lost] = cKDTree(shape.verts[keep]).query(shape.verts[lost])[1]
+    core = Shape(shape.verts[keep], None if faces is None else index[faces], shape.name, shape.path)
+    return CleanedShape(core, to_core, keep.astype(np.int64), non_manifold, notes)
+
+
+def validate_shape(shape: Shape, *, allow_components: bool = False, allow_boundary: bool = True) -> None:
+    """Raise :class:`ShapeError` naming the first problem found.
+
+    Checks: at least 3 vertices, finite coordinates, face indices in ``[0, n)``, no repeated index in
+    a face, no zero-area face, no edge shared by more than two faces, no vertex outside every face,
+    and a single connected component (several components give several zero eigenvalues; pass
+    ``allow_components=True`` to accept them with a warning).
+    """
+    _check_usable(shape)
+    label = shape._label()
+    v, f = shape.verts, shape.faces
+    if f is None:
+        return
+    n = v.shape[0]
     rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
     if rep.any():
         raise ShapeError(f"{label}: {int(rep.sum())} faces repeat a vertex, first is face {int(np.argmax(rep))}")

@@ -41,6 +41,7 @@ def zoomout(
     *,
     adjoint: bool = True,
     samples: tuple[torch.Tensor, torch.Tensor] | None = None,
+    landmarks: tuple[torch.Tensor, torch.Tensor] | None = None,
     return_p2p: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """ZoomOut (Melzi et al. 2019): grow ``C`` from its size to ``k_final`` by ``step``, alternating
@@ -56,6 +57,8 @@ def zoomout(
             (sampled ZoomOut: the nearest-neighbour cost drops by ``n_x n_y / (s_x s_y)``; the
             projection then uses the least-squares pseudo-inverse of ``Φ_y`` on the samples). The
             final map is always extracted at full resolution.
+        landmarks: ``(idx_x [L], idx_y [L])`` corresponding vertices kept through every iteration
+            (``p2p_yx[idx_y] = idx_x``, and both are added to the samples).
         return_p2p: also return the final ``p2p_yx`` ``[n_y]`` (full resolution).
 
     Returns:
@@ -65,20 +68,41 @@ def zoomout(
     k_final = kmax if k_final is None else k_final
     if k_final > kmax:
         raise ValueError(f"ZoomOut to k={k_final} needs that many basis functions; bases have {evecs_x.shape[1]} and {evecs_y.shape[1]}")
-    to_p2p = adjoint_fmap_to_pointmap if adjoint else fmap_to_pointmap
+    convert = adjoint_fmap_to_pointmap if adjoint else fmap_to_pointmap
+    fixed = fixed_s = None
+    if landmarks is not None:
+        fixed = (torch.as_tensor(landmarks[0], device=evecs_x.device).long(),
+                 torch.as_tensor(landmarks[1], device=evecs_x.device).long())
+        if fixed[0].shape != fixed[1].shape:
+            raise ValueError(f"landmarks differ in number: {fixed[0].numel()} on X, {fixed[1].numel()} on Y")
     if samples is None:
         phi_x, phi_y, m_y = evecs_x, evecs_y, mass_y
+        fixed_s = fixed
     else:
-        phi_x, phi_y, m_y = evecs_x[samples[0]], evecs_y[samples[1]], None
+        sx, sy = samples
+        if fixed is not None:
+            # Landmarks join the samples, at the end of each set, so they can be held in place there.
+            sx, sy = torch.cat([sx, fixed[0]]), torch.cat([sy, fixed[1]])
+            L = fixed[0].numel()
+            fixed_s = (torch.arange(sx.numel() - L, sx.numel(), device=sx.device),
+                       torch.arange(sy.numel() - L, sy.numel(), device=sy.device))
+        phi_x, phi_y, m_y = evecs_x[sx], evecs_y[sy], None
+
+    def to_p2p(C, ex, ey, hold):
+        p2p = convert(C, ex, ey)
+        if hold is not None:
+            p2p[hold[1]] = hold[0]
+        return p2p
+
     C = C_xy
     ky, kx = C.shape
     while max(ky, kx) < k_final:
-        p2p = to_p2p(C, phi_x, phi_y)
+        p2p = to_p2p(C, phi_x, phi_y, fixed_s)
         ky, kx = min(ky + step, k_final), min(kx + step, k_final)
         C = pointmap_to_fmap(p2p, phi_x[:, :kx], phi_y[:, :ky], m_y)
-    p2p = to_p2p(C, evecs_x, evecs_y)
+    p2p = to_p2p(C, evecs_x, evecs_y, fixed)
     if samples is not None:
         # One full-resolution projection and extraction removes the sampling's aliasing.
         C = pointmap_to_fmap(p2p, evecs_x[:, :k_final], evecs_y[:, :k_final], mass_y)
-        p2p = to_p2p(C, evecs_x, evecs_y)
+        p2p = to_p2p(C, evecs_x, evecs_y, fixed)
     return (C, p2p) if return_p2p else C

@@ -211,7 +211,7 @@ def _commutator_normal(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
     X ``[F, k_x, k_x]``, Y ``[F, k_y, k_y]``. With ``L = I⊗Xᵀ − Y⊗I``:
     ``LᵀL = I⊗XXᵀ + YᵀY⊗I − Y⊗X − Yᵀ⊗Xᵀ``, summed over f without forming any ``L``.
     """
-    F, kx, ky = X.shape[0], X.shape[-1], Y.shape[-1]
+    kx, ky = X.shape[-1], Y.shape[-1]
     eye_x = torch.eye(kx, dtype=X.dtype, device=X.device)
     eye_y = torch.eye(ky, dtype=X.dtype, device=X.device)
     H = torch.kron(eye_y, (X @ X.transpose(-1, -2)).sum(0)) + torch.kron((Y.transpose(-1, -2) @ Y).sum(0), eye_x)
@@ -251,6 +251,8 @@ def solve_fmap(
     dcomm_ops: tuple[torch.Tensor, torch.Tensor] | None = None,
     w_orient: float = 0.0,
     orient_ops: tuple[torch.Tensor, torch.Tensor] | None = None,
+    w_points: float = 0.0,
+    points: tuple[torch.Tensor, torch.Tensor] | None = None,
     normalize_weights: bool = True,
 ) -> torch.Tensor:
     """Exact minimiser ``C_xy`` of the classical energy (see module docstring).
@@ -261,6 +263,9 @@ def solve_fmap(
         dcomm_ops: ``(X, Y)`` with ``X`` ``[d', k_x, k_x]`` and ``Y`` ``[d', k_y, k_y]`` multiplicative
             operators (:func:`descriptor_commutativity_operators`).
         orient_ops: ``(O_x, O_y)`` orientation operators of the same shapes (:func:`orientation_operators`).
+        w_points, points: pointwise constraints ``Σ_l ‖Φ_y[i_l] C − Φ_x[j_l]‖²`` for corresponding
+            vertices ``(i_l, j_l)`` (landmarks), given as the basis rows ``(Φ_x[j] [L, k_x], Φ_y[i] [L, k_y])``:
+            the delta function at ``j_l`` must pull back to the one at ``i_l``.
         normalize_weights: divide each term by the mean diagonal of its Hessian (its curvature per
             entry of C), so the weights are relative and independent of units, k and descriptor
             scale. With ``False`` the weights multiply the raw energies.
@@ -283,17 +288,26 @@ def solve_fmap(
         w_desc = w_desc * p_eff / max(float((coef_x[:, 1:] ** 2).sum()) / (coef_x.shape[0] * kx), 1e-300)
         w_lap = w_lap / max(float(D.mean()), 1e-300)
         terms = [(w * p_eff / _operator_scale(ops), ops) for w, ops in terms]
-    if not terms:
+    use_points = w_points > 0 and points is not None and points[0].shape[0] > 0
+    if use_points and normalize_weights:
+        # The Hessian (PᵀP) ⊗ I has mean diagonal ‖P‖²/k_y; one landmark weighs like one descriptor.
+        w_points = w_points * points[1].shape[0] / max(float((points[1] ** 2).sum()) / ky, 1e-300)
+    if not terms and not use_points:
         C = solve_rowwise(coef_x, coef_y, D, w_lap / max(w_desc, 1e-300))
         return C if batched else C[0]
     if coef_x.shape[0] != 1:
-        raise ValueError("operator terms are solved one pair at a time")
+        raise ValueError("operator terms and pointwise constraints are solved one pair at a time")
     A, Bc = coef_x[0], coef_y[0]
     eye_y = torch.eye(ky, dtype=A.dtype, device=A.device)
     H = w_desc * torch.kron(eye_y, A @ A.T) + w_lap * torch.diag(D[0].reshape(-1))
     g = w_desc * (Bc @ A.T).reshape(-1)
     for w, (Ox, Oy) in terms:
         H = H + w * _commutator_normal(Ox, Oy)
+    if use_points:
+        # Σ_l ‖Cᵀ p_l − q_l‖² with vec_r(Cᵀp) = (pᵀ ⊗ I) vec_r(C): Hessian (PᵀP) ⊗ I, linear term vec_r(PᵀQ).
+        Q, P = points[0].to(A.dtype), points[1].to(A.dtype)
+        H = H + w_points * torch.kron(P.T @ P, torch.eye(kx, dtype=A.dtype, device=A.device))
+        g = g + w_points * (P.T @ Q).reshape(-1)
     C = torch.linalg.solve(H, g).reshape(ky, kx)
     return C[None] if batched else C
 
