@@ -19,9 +19,10 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "Shape": "shape", "ShapeError": "errors", "load_shape": "shape", "save_shape": "shape", "validate_shape": "shape",
+    "clean_shape": "shape", "CleanedShape": "shape", "ShapeWarning": "shape",
     "cotan_stiffness": "operators", "mass_matrix": "operators", "laplacian_and_mass": "operators",
     "PreparedShape": "prepared", "prepare": "prepared", "compute_basis": "prepared", "compute_bases": "prepared",
-    "diffusion_operators": "prepared",
+    "diffusion_operators": "prepared", "landmark_vertices": "prepared",
     "SpectralBasis": "spectral", "project": "spectral", "reconstruct": "spectral",
     "cache_dir": "cache", "clear_cache": "cache",
     "hks": "descriptors", "wks": "descriptors", "landmark_hks": "descriptors", "landmark_wks": "descriptors",

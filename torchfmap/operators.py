@@ -98,7 +98,7 @@ def laplacian_and_mass(
         except ImportError:  # pragma: no cover - depends on the environment
             raise ShapeError(
                 f"{_label(shape)}: point clouds and laplacian='robust' need the robust_laplacian package "
-                "(pip install 'torchfmap[robust]')"
+                "(pip install robust_laplacian)"
             ) from None
         if mass != "lumped":
             raise ValueError("laplacian='robust' only provides a lumped mass")
