@@ -398,3 +398,55 @@ def test_rotations_flag_needs_a_model(tmp_path, capsys):
     assert rc != 0
     err = capsys.readouterr().err
     assert "--rotations" in err and "learned" in err
+
+
+# ---------------------------------------------------------------------------------------- symmetry
+
+
+def mirror_symmetric_bumps() -> tuple[Shape, np.ndarray]:
+    """An icosphere with bumps placed in mirror pairs about x = 0 (and a non-symmetric stretch
+    in y and z): one reflection symmetry. Returns the shape and each vertex's exact mirror."""
+    m = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+    flip = np.array([-1.0, 1.0, 1.0])
+    centers = np.array([[0.6, 0.5, 0.62], [0.3, -0.8, 0.5], [0.5, 0.1, -0.86]])
+    centers /= np.linalg.norm(centers, axis=1, keepdims=True)
+    r = 1 + sum(a * np.exp(-np.sum((v - c) ** 2, 1) / 0.15) + a * np.exp(-np.sum((v - c * flip) ** 2, 1) / 0.15)
+                for c, a in zip(centers, [0.5, 0.35, 0.25]))
+    r += 0.3 * np.exp(-np.sum((v - [0, 0.2, 0.98]) ** 2, 1) / 0.2)  # on the symmetry plane: breaks the others
+    mirror = np.linalg.norm((v * flip)[:, None] - v[None], axis=2).argmin(1)
+    return Shape(v * r[:, None] * np.array([1.0, 1.3, 0.8]), f, name="mirrored"), mirror
+
+
+def test_symmetry_command_writes_each_vertex_mirror(tmp_path, capsys):
+    s, mirror = mirror_symmetric_bumps()
+    save_shape(s, tmp_path / "sym.off")
+    out, asym = tmp_path / "s.txt", tmp_path / "a.txt"
+    assert main(["symmetry", str(tmp_path / "sym.off"), "-o", str(out), "--asymmetry", str(asym)]) == 0
+    got = np.loadtxt(out, dtype=np.int64)
+    assert got.shape == (s.n_verts,)
+    assert np.mean(got == mirror) > 0.8
+    assert np.mean(got == np.arange(s.n_verts)) < 0.2  # not the identity
+    a = np.loadtxt(asym)
+    assert a.shape == (s.n_verts,) and np.all(a >= 0) and a.mean() < 0.02
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_symmetry_command_refuses_point_clouds(tmp_path, capsys):
+    s, _ = mirror_symmetric_bumps()
+    trimesh.PointCloud(s.verts).export(tmp_path / "cloud.ply")
+    rc = main(["symmetry", str(tmp_path / "cloud.ply"), "-o", str(tmp_path / "s.txt")])
+    assert_user_error(rc, capsys, "cloud.ply", "point cloud", "triangle mesh")
+
+
+def test_symmetry_command_maps_every_vertex_of_a_mesh_with_pieces(tmp_path, capsys):
+    s, mirror = mirror_symmetric_bumps()
+    tet = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]) * 0.05 + np.array([0.0, 0.0, 1.8])
+    tet_f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]) + s.n_verts
+    save_shape(Shape(np.vstack([s.verts, tet]), np.vstack([s.faces, tet_f])), tmp_path / "pieces.off")
+    out = tmp_path / "s.txt"
+    assert main(["symmetry", str(tmp_path / "pieces.off"), "-o", str(out)]) == 0
+    got = np.loadtxt(out, dtype=np.int64)
+    assert got.shape == (s.n_verts + 4,) and got.max() < s.n_verts
+    assert np.mean(got[: s.n_verts] == mirror) > 0.8
+    assert "2 connected components" in capsys.readouterr().err

@@ -122,18 +122,24 @@ def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.n
     return arr
 
 
+def _fields(path: Path, what: str):
+    """``(line number, line, fields)`` of each line of a text file holding something, without
+    ``#`` comments and blank lines."""
+    if not path.is_file():
+        raise CLIError(f"{path}: no such {what} file")
+    for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        tok = line.split("#", 1)[0].split()
+        if tok:
+            yield lineno, line, tok
+
+
 def read_landmarks_file(path: str | os.PathLike) -> np.ndarray:
     """``[L, 2]`` int64 ``(source vertex, target vertex)`` pairs from a file of ``i j`` lines
     (0-based; ``#`` comments and blank lines ignored). Ranges and repeats are checked against the
     shapes by :func:`torchfmap.prepared.landmark_vertices`."""
     p = Path(path)
-    if not p.is_file():
-        raise CLIError(f"{p}: no such landmarks file")
     rows = []
-    for lineno, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-        tok = line.split("#", 1)[0].split()
-        if not tok:
-            continue
+    for lineno, line, tok in _fields(p, "landmarks"):
         try:
             if len(tok) != 2:
                 raise ValueError
@@ -251,6 +257,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="MAP.txt|OUT_DIR", help="map file to write (a folder with --pairs)")
     p.add_argument("--pairs", default=None, metavar="FILE",
                    help="match every 'SOURCE TARGET' line of FILE (paths relative to the current folder, else to FILE's)")
+    p.add_argument("--partial", action="store_true", default=None,
+                   help="SOURCE is a part of TARGET (a cut, a scan with holes): partial functional map "
+                        "(Rodola et al. 2017), SOURCE kept at TARGET's scale; line i is the TARGET vertex of "
+                        "SOURCE vertex i")
     p.add_argument("--landmarks", default=None, metavar="LM.txt",
                    help="known correspondences, one 'i j' per line: SOURCE vertex i corresponds to TARGET vertex j "
                         "(0-based); used as descriptors and constraints of the solve and kept through ZoomOut")
@@ -259,6 +269,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "function on TARGET to those of its pull-back on SOURCE (a_source = C a_target), in the "
                         "eigenbases of the unit-area, centred shapes")
     _add_match_options(p)
+
+    p = sub.add_parser("symmetry", help="find the intrinsic mirror image of every vertex of a mesh",
+                       description="Compute the intrinsic (left-right) symmetry of SHAPE through an "
+                                   "orientation-reversing functional map of the shape to itself, refined by "
+                                   "ZoomOut. Writes one line per vertex: the 0-based index of its mirror vertex.")
+    p.add_argument("shape", metavar="SHAPE")
+    p.add_argument("-o", "--output", required=True, metavar="SYM.txt")
+    p.add_argument("--asymmetry", default=None, metavar="ASYM.txt",
+                   help="also write each vertex's asymmetry: mean |d(x, y) - d(s(x), s(y))| over sample points y, "
+                        "geodesic distances / sqrt(area) (0 where the shape is its own mirror image)")
+    p.add_argument("--no-cache", action="store_true", help="do not read or write the cache")
 
     p = sub.add_parser("eval", help="evaluate maps on a dataset with ground truth",
                        description="Evaluate on a dataset in the standard layout (DATASET_DIR/off/*.off, "
@@ -327,6 +348,8 @@ def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
 
 
 def cmd_match(args: argparse.Namespace) -> int:
+    if args.partial:
+        raise CLIError("--partial is not wired to the matcher in this build")
     _match_kwargs(args)  # an option that does not apply fails here, before any work
     if args.pairs is not None:
         return _match_pairs(args)
@@ -376,13 +399,8 @@ def cmd_match(args: argparse.Namespace) -> int:
 def _read_pair_list(path: str) -> list[tuple[str, str]]:
     """``(source, target)`` paths from a pairs file (``#`` comments and blank lines ignored)."""
     p = Path(path)
-    if not p.is_file():
-        raise CLIError(f"{p}: no such pairs file")
     out = []
-    for lineno, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-        tok = line.split("#", 1)[0].split()
-        if not tok:
-            continue
+    for lineno, _, tok in _fields(p, "pairs"):
         if len(tok) != 2:
             raise CLIError(f"{p}:{lineno}: expected 'SOURCE TARGET', got {len(tok)} fields")
         resolved = []
@@ -648,8 +666,40 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_symmetry(args: argparse.Namespace) -> int:
+    from .prepared import PreparedShape, bases_in_background
+
+    t0 = time.perf_counter()
+    if not Path(args.shape).exists():
+        raise CLIError(f"{args.shape}: no such file")
+    shape = PreparedShape.load(args.shape, cache=not args.no_cache)
+    if shape.faces is None:
+        raise CLIError(f"{args.shape}: is a point cloud; intrinsic symmetry needs a triangle mesh (it reads "
+                       "the orientation of the faces)")
+    print(f"shape {args.shape}: {shape.n_original} vertices, {shape.shape.n_faces} faces")
+    with bases_in_background([shape], SYMMETRY_BASIS):
+        from .symmetry import symmetry_map
+    res = symmetry_map(shape, compute_asymmetry=args.asymmetry is not None)  # indexed by the vertices as given
+    _write_map(args.output, res.p2p)
+    if args.asymmetry is not None:
+        _write_atomically(args.asymmetry, lambda fh: np.savetxt(fh, res.asymmetry, fmt="%.6g"))
+    for name, sec in res.timings.items():
+        print(f"  {name:<12s} {_fmt_s(sec):>10s}")
+    v = shape.original.verts
+    moved = np.linalg.norm(v - v[res.p2p], axis=1).mean() / shape.scale
+    print(f"wrote {args.output}: {res.p2p.shape[0]} lines (mirror vertex of each vertex; {100 * res.involution_fraction:.0f} % "
+          f"map back to themselves under s(s(x)); mean Euclidean |x - s(x)| {100 * moved:.1f} x100 of sqrt(area)) in "
+          f"{_fmt_s(time.perf_counter() - t0)}")
+    if args.asymmetry is not None:
+        print(f"wrote {args.asymmetry}: asymmetry of each vertex (mean {100 * float(np.mean(res.asymmetry)):.2f} x100)")
+    return 0
+
+
+#: The basis the symmetry command solves while torch loads (symmetry_map's default k_final).
+SYMMETRY_BASIS = 80
+
 _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_match, "eval": cmd_eval,
-             "render": cmd_render}
+             "render": cmd_render, "symmetry": cmd_symmetry}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
