@@ -26,8 +26,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .defaults import (CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, REFINE_DEFAULTS, classical_basis_size,
-                       resolve_options)
+from .defaults import (CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, PARTIAL_BASIS, REFINE_DEFAULTS,
+                       check_partial_options, classical_basis_size, resolve_options)
 
 __all__ = ["main", "read_map_file", "read_landmarks_file", "CLIError"]
 
@@ -63,8 +63,9 @@ def _fmt_s(seconds: float) -> str:
     return f"{seconds:.2f} s" if seconds < 100 else f"{seconds / 60:.1f} min"
 
 
-def _prepared_pair(source: str, target: str, cache: bool = True):
-    """Load and prepare two shapes that must share a file format (the suffix decides)."""
+def _prepared_pair(source: str, target: str, cache: bool = True, partial: bool = False):
+    """Load and prepare two shapes that must share a file format (the suffix decides); with
+    ``partial``, the source at the target's scale (a part keeps its area fraction)."""
     from .prepared import PreparedShape
 
     s_suf, t_suf = Path(source).suffix.lower(), Path(target).suffix.lower()
@@ -76,7 +77,8 @@ def _prepared_pair(source: str, target: str, cache: bool = True):
             f"source and target have different file formats ({source}: '{s_suf or 'none'}', "
             f"{target}: '{t_suf or 'none'}'); convert one so both use the same format"
         )
-    return PreparedShape.load(source, cache=cache), PreparedShape.load(target, cache=cache)
+    full = PreparedShape.load(target, cache=cache)
+    return PreparedShape.load(source, cache=cache, scale=full.scale if partial else None), full
 
 
 def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.ndarray:
@@ -215,6 +217,10 @@ def _match_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     where they do not apply (:func:`torchfmap.defaults.resolve_options`, no torch needed)."""
     given = {name: getattr(args, name) for name in _MATCH_OPTIONS if getattr(args, name, None) is not None}
     try:
+        if getattr(args, "partial", None):
+            check_partial_options(given, getattr(args, "landmarks", None) is not None)
+            given["partial"] = True
+            return given
         resolve_options(args.model is not None, given)
     except ValueError as exc:
         raise CLIError(_as_flags(_one_line(exc))) from None
@@ -320,6 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _basis_size(args: argparse.Namespace) -> int:
     """The basis the match will need, as far as it is known before torch loads (for a model, the
     size the shipped models need; a larger need is solved when the model is read)."""
+    if getattr(args, "partial", None):
+        return max(PARTIAL_BASIS, args.k_final or 0)
     if args.model is not None:
         return max(MODEL_BASIS_GUESS, args.k_final or 0)
     return classical_basis_size(resolve_options(False, _match_kwargs(args)))
@@ -348,15 +356,13 @@ def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
 
 
 def cmd_match(args: argparse.Namespace) -> int:
-    if args.partial:
-        raise CLIError("--partial is not wired to the matcher in this build")
     _match_kwargs(args)  # an option that does not apply fails here, before any work
     if args.pairs is not None:
         return _match_pairs(args)
     if args.source is None or args.target is None:
         raise CLIError("match needs SOURCE and TARGET, or --pairs FILE")
     t_all = time.perf_counter()
-    source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache)
+    source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache, partial=bool(args.partial))
     landmarks = None
     if args.landmarks is not None:
         from .prepared import landmark_vertices
@@ -376,6 +382,9 @@ def cmd_match(args: argparse.Namespace) -> int:
     run = _matcher(args, (source, target))
     t_import = time.perf_counter() - t0
     res = run(source, target, **({} if landmarks is None else {"landmarks": landmarks}))
+    if res.membership is not None:
+        print(f"  partial: the source covers about {100 * float(np.mean(res.membership > 0.5)):.0f} % of the target's "
+              "vertices (estimated region)")
     if res.scores:
         print("  candidates (||C^T C - I||, smaller is kept): "
               + ", ".join(f"{k} {v:.3f}" for k, v in res.scores.items()) + f" -> kept {res.method}")
@@ -426,6 +435,8 @@ def _match_pairs(args: argparse.Namespace) -> int:
         raise CLIError("--save-fmap writes one matrix; it does not apply to --pairs")
     if args.landmarks:
         raise CLIError("--landmarks holds vertices of one pair; it does not apply to --pairs")
+    if args.partial:
+        raise CLIError("--partial matches one part to one full shape; it does not apply to --pairs")
     pair_list = _read_pair_list(args.pairs)
     out_dir = Path(args.output)
     if out_dir.exists() and not out_dir.is_dir():

@@ -47,3 +47,25 @@ def classical_basis_size(opts: dict[str, Any]) -> int:
     """The eigenpairs the classical path needs with resolved options ``opts``: ZoomOut's final
     size, or the solved map's size without ZoomOut."""
     return int(opts["k_final"]) if opts["refine"] == "zoomout" else int(opts["k_init"])
+
+
+#: The partial path (:func:`torchfmap.fmap.partial.match_partial`): the target side of the solved
+#: map, and the basis both shapes get (its WKS on the target's energy grid reads 200 eigenpairs).
+PARTIAL_K_INIT = 30
+PARTIAL_BASIS = 200
+#: The matcher's options that apply to partial matching (it has its own energy and weights).
+PARTIAL_OPTIONS = ("k_init", "k_final", "step", "refine", "zoomout_samples")
+
+
+def check_partial_options(given: dict[str, Any], landmarks: bool = False) -> None:
+    """Refuse, with a ``ValueError`` naming it, an option given (not ``None``) that does not apply
+    to partial matching."""
+    for name, value in given.items():
+        if value is not None and name not in PARTIAL_OPTIONS:
+            raise ValueError(f"option {name} does not apply to partial matching (it has its own energy; "
+                             f"options there: k_init, k_final, step, refine)")
+    if given.get("refine") == "icp":
+        raise ValueError("partial matching refines by ZoomOut restricted to the estimated region, or not at all "
+                         "(refine='zoomout' or 'none'), not by ICP")
+    if landmarks:
+        raise ValueError("option landmarks does not apply to partial matching yet")

@@ -29,19 +29,26 @@ def hks_times(evals: torch.Tensor, n_times: int) -> torch.Tensor:
     return torch.exp(lo[..., None] + (hi - lo)[..., None] * u)
 
 
-def hks(evals: torch.Tensor, evecs: torch.Tensor, n_times: int = 16, times: torch.Tensor | None = None, scaled: bool = True) -> torch.Tensor:
+def hks(evals: torch.Tensor, evecs: torch.Tensor, n_times: int = 16, times: torch.Tensor | None = None, scaled: bool = True,
+        *, reference_evals: torch.Tensor | None = None) -> torch.Tensor:
     """Heat kernel signature ``Σ_i exp(−λ_i t) φ_i(x)²`` → ``[..., n, n_times]``.
 
     Args:
         times: ``[..., T]`` times (units area); default :func:`hks_times`.
         scaled: divide by the heat trace ``Σ_i exp(−λ_i t)`` (scale-invariant values).
+        reference_evals: ``[..., k_r]`` eigenvalues of another shape at the same scale (e.g. the
+            full shape a part is matched to): the default times and the heat trace of ``scaled`` are
+            then that shape's, so that the two shapes' signatures are comparable values (a part's
+            own trace would grow them by the inverse area fraction).
     """
+    ref = evals if reference_evals is None else reference_evals
     if times is None:
-        times = hks_times(evals, n_times)
+        times = hks_times(ref, n_times)
     coefs = torch.exp(-evals[..., None, :] * times[..., :, None])  # [..., T, k]
     out = (evecs**2) @ coefs.transpose(-1, -2)  # [..., n, T]
     if scaled:
-        out = out / coefs.sum(-1)[..., None, :]
+        trace = coefs if reference_evals is None else torch.exp(-ref[..., None, :] * times[..., :, None])
+        out = out / trace.sum(-1)[..., None, :]
     return out
 
 
@@ -57,24 +64,37 @@ def wks_energies(evals: torch.Tensor, n_energies: int) -> tuple[torch.Tensor, to
     return lo[..., None] + (hi - lo)[..., None] * u, sigma
 
 
-def _wks_filters(evals: torch.Tensor, n_energies: int) -> torch.Tensor:
-    energies, sigma = wks_energies(evals, n_energies)
+def _wks_filters(evals: torch.Tensor, n_energies: int, reference_evals: torch.Tensor | None = None) -> torch.Tensor:
+    ref = evals if reference_evals is None else reference_evals
+    energies, sigma = wks_energies(ref, n_energies)
     pos = _positive(evals)
+    if reference_evals is not None:
+        # Beyond the reference's spectrum the reference has no eigenvalues: keeping this shape's
+        # there would make the top energies disagree between the two.
+        pos = pos & (evals <= reference_evals.amax(-1, keepdim=True) * (1 + 1e-12))
     log_e = torch.log(torch.where(pos, evals, torch.ones_like(evals)))
     g = torch.exp(-((energies[..., :, None] - log_e[..., None, :]) ** 2) / (2 * sigma[..., None, None] ** 2))
     return g * pos[..., None, :]  # [..., E, k]
 
 
-def wks(evals: torch.Tensor, evecs: torch.Tensor, n_energies: int = 100, scaled: bool = True) -> torch.Tensor:
+def wks(evals: torch.Tensor, evecs: torch.Tensor, n_energies: int = 100, scaled: bool = True,
+        *, reference_evals: torch.Tensor | None = None) -> torch.Tensor:
     """Wave kernel signature → ``[..., n, n_energies]``.
 
     ``WKS(x, e) = Σ_i φ_i(x)² g_e(λ_i)`` with ``g_e(λ) = exp(−(e − log λ)² / 2σ²)``, energies
     log-spaced over the spectrum and ``σ = 7 δ`` (δ the energy step), normalised by ``Σ_i g_e(λ_i)``.
+
+    ``reference_evals`` ``[..., k_r]``: eigenvalues of another shape at the same scale (the full
+    shape a part is matched to). Energies, σ and the normalisation are then that shape's, and this
+    shape's eigenvalues above the reference's largest are left out, so that a part and its full
+    shape get the same values at corresponding interior points (``Σ_i φ_i(x)² g_e(λ_i)`` is a local
+    density of states, independent of the area; a part's own normaliser is smaller by its area fraction).
     """
-    g = _wks_filters(evals, n_energies)
+    g = _wks_filters(evals, n_energies, reference_evals)
     out = (evecs**2) @ g.transpose(-1, -2)
     if scaled:
-        out = out / g.sum(-1).clamp_min(torch.finfo(g.dtype).tiny)[..., None, :]
+        norm = g if reference_evals is None else _wks_filters(reference_evals, n_energies, reference_evals)
+        out = out / norm.sum(-1).clamp_min(torch.finfo(g.dtype).tiny)[..., None, :]
     return out
 
 
@@ -104,18 +124,31 @@ def landmark_wks(evals: torch.Tensor, evecs: torch.Tensor, landmarks: torch.Tens
     return _landmark(evecs, g, landmarks)
 
 
-def spectral_descriptors(basis, kind: str = "wks", n_descr: int = 100, step: int = 5) -> torch.Tensor:
+def spectral_descriptors(basis, kind: str = "wks", n_descr: int = 100, step: int = 5, *, reference=None) -> torch.Tensor:
     """Descriptors ``[n, ⌈n_descr/step⌉]`` of a :class:`~torchfmap.SpectralBasis` (``"wks"``,
     ``"hks"`` or ``"wks+hks"``: every ``step``-th of ``n_descr`` energies or times), each column
-    scaled to unit M-norm, in the basis's dtype."""
-    parts = []
-    for name in kind.split("+"):
-        if name == "wks":
-            parts.append(wks(basis.evals, basis.evecs, n_descr)[:, ::step])
-        elif name == "hks":
-            parts.append(hks(basis.evals, basis.evecs, n_descr)[:, ::step])
-        else:
-            raise ValueError(f"unknown descriptor {name!r} (expected 'wks', 'hks' or 'wks+hks')")
-    d = torch.cat(parts, 1)
-    norm = torch.sqrt((basis.mass[:, None] * d**2).sum(0))
+    scaled to unit M-norm, in the basis's dtype.
+
+    ``reference``: the :class:`~torchfmap.SpectralBasis` of another shape at the same scale (for a
+    part, its full shape): energies, times and normalisations are that shape's, and each column
+    is divided by the M-norm of the reference's column instead of its own, so that a part's
+    descriptors equal the full shape's at corresponding interior points (see :func:`wks`).
+    """
+    def columns(b, ref_evals):
+        parts = []
+        for name in kind.split("+"):
+            if name == "wks":
+                parts.append(wks(b.evals, b.evecs, n_descr, reference_evals=ref_evals)[:, ::step])
+            elif name == "hks":
+                parts.append(hks(b.evals, b.evecs, n_descr, reference_evals=ref_evals)[:, ::step])
+            else:
+                raise ValueError(f"unknown descriptor {name!r} (expected 'wks', 'hks' or 'wks+hks')")
+        return torch.cat(parts, 1)
+
+    d = columns(basis, None if reference is None else reference.evals.to(basis.evals))
+    if reference is None:
+        norm = torch.sqrt((basis.mass[:, None] * d**2).sum(0))
+    else:
+        r = columns(reference, None).to(d)
+        norm = torch.sqrt((reference.mass.to(d)[:, None] * r**2).sum(0))
     return d / norm.clamp_min(torch.finfo(d.dtype).tiny)

@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .defaults import CLASSICAL_DEFAULTS, MODEL_DEFAULTS, classical_basis_size, resolve_options
+from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_K_INIT, check_partial_options,
+                       classical_basis_size, resolve_options)
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input
 from .fmap.convert import adjoint_fmap_to_pointmap
@@ -40,7 +41,9 @@ from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import icp_refine, zoomout
 from .fmap.solve import solve_fmap
 from .learned import load_model, zoomout_size
+from .parallel import torch_threads
 from .prepared import PreparedShape, ensure_bases, landmark_vertices, prepare
+from .shape import Shape
 
 __all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICAL_DEFAULTS", "MODEL_DEFAULTS"]
 
@@ -60,9 +63,12 @@ class MatchResult:
         fmap_t2s: ``C`` ``[k, k]`` (float, on the CPU): spectral coefficients of a function on the
             target (in the target's unit-area eigenbasis) to those of its pull-back on the source,
             ``a_source = C a_target``; it is ``Φ_s⁺ Π Φ_t`` of the point map after refinement.
-        method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept).
+        method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept);
+            ``"partial"`` or ``"partial-model"`` with ``partial=True``.
         timings: seconds per stage.
         scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared.
+        membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
+            the source covers (``fmap_t2s`` is then ``[k_source, k_target]``, rectangular).
     """
 
     p2p_s2t: np.ndarray
@@ -70,6 +76,7 @@ class MatchResult:
     method: str = "classical"
     timings: dict[str, float] = field(default_factory=dict)
     scores: dict[str, float] = field(default_factory=dict)
+    membership: np.ndarray | None = None
 
 
 class _Timer:
@@ -93,7 +100,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
           finetune_lr: float | None = None, rotations: int | None = None, up_axis: int | str | None = None,
           with_classical: bool | None = None, refine: str | None = None, k_final: int | str | None = None,
           step: int | None = None, zoomout_samples: int | None = 1500, icp_iters: int | None = None,
-          landmarks: Any = None, cache: bool = True, verbose: bool = False) -> MatchResult:
+          landmarks: Any = None, partial: bool = False, cache: bool = True, verbose: bool = False) -> MatchResult:
     """Match ``source`` to ``target``: for each source vertex, its target vertex.
 
     Args:
@@ -125,6 +132,15 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         kernels to the descriptors and pointwise constraints to the solve; on both paths ZoomOut
         keeps them (``p2p_s2t[i] = j``). Out-of-range or repeated vertices raise ``ValueError``.
 
+    partial: the source is a part of the target (a cut, a scan with holes): the partial functional
+        map of Rodolà et al. 2017 (:func:`~torchfmap.fmap.partial.match_partial`: a slanted
+        rectangular map of rank set by the area ratio, a membership function on the target solved
+        with it, ZoomOut restricted to the estimated region). The source is prepared at the
+        target's scale, so the files must share units. Features: WKS on the target's energy grid,
+        or the model's. Options: k_init (the target side of the solved map, default 30), k_final,
+        step, refine (``"zoomout"``/``"none"``); the classical weights and landmarks do not apply.
+        ``MatchResult.membership`` holds the estimated region.
+
     Shapes as scanners and remeshers give them are repaired when prepared (duplicate vertices
     merged, degenerate faces dropped, several components solved on the largest, the robust
     Laplacian for non-manifold edges; one :class:`~torchfmap.shape.ShapeWarning` says what was
@@ -140,8 +156,20 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
                  w_lap=w_lap, w_dcomm=w_dcomm, w_orient=w_orient, mask=mask, k=k, finetune_steps=finetune_steps,
                  finetune_lr=finetune_lr, rotations=rotations, up_axis=up_axis, with_classical=with_classical,
                  refine=refine, k_final=k_final, step=step, zoomout_samples=zoomout_samples, icp_iters=icp_iters)
+    if partial:
+        check_partial_options(given, landmarks is not None)
+        given["k_init"] = None  # the partial solve reads it below, not as a classical option
     o = resolve_options(model is not None, given)
     tick = _Timer(verbose)
+    if partial:
+        X = prepare(target, cache=cache)
+        Y = _at_scale(source, X, cache)
+        tick("prepare")
+        res = _partial(X, Y, None if model is None else load_model(model), o, tick,
+                       PARTIAL_K_INIT if k_init is None else int(k_init))
+        res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]
+        res.membership = res.membership[X.to_core]
+        return res
     # X = target, Y = source: p2p_yx is then "for each source vertex, its target vertex".
     X, Y = prepare(target, cache=cache), prepare(source, cache=cache)
     tick("prepare")
@@ -156,6 +184,54 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         given = np.asarray(landmarks, dtype=np.int64)
         res.p2p_s2t[given[:, 0]] = given[:, 1]
     return res
+
+
+def _at_scale(source: Any, full: PreparedShape, cache: bool) -> PreparedShape:
+    """The part prepared at the full shape's scale, so that its area fraction is kept."""
+    if isinstance(source, PreparedShape):
+        if math.isclose(source.scale, full.scale, rel_tol=1e-12):
+            return source
+        source = source.original
+    if not isinstance(source, Shape):
+        return PreparedShape.load(source, scale=full.scale, cache=cache)
+    return PreparedShape(source, scale=full.scale, cache=cache)
+
+
+def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o: dict[str, Any], tick: _Timer,
+             k_init: int) -> MatchResult:
+    """Part Y → full X by :func:`~torchfmap.fmap.partial.match_partial` (results on the prepared shapes)."""
+    from .fmap.partial import match_partial, partial_wks
+
+    zoom = o["refine"] == "zoomout"
+    k_final = (100 if o["k_final"] == "auto" else int(o["k_final"])) if zoom else k_init
+    if k_init < 1 or k_final < k_init:
+        raise ValueError(f"partial matching needs 1 <= k_init <= k_final, got k_init={k_init}, k_final={k_final}")
+    k_x = max(PARTIAL_BASIS, k_final)
+    X.check_k(k_x, "k_final")
+    k_y = min(k_x, Y.n_verts - 1)
+    ensure_bases([X], k_x)
+    ensure_bases([Y], k_y)
+    tick("bases")
+    bx, by = X.basis(k_x), Y.basis(k_y)
+    if net is None:
+        dy, dx = partial_wks(by, bx)
+    else:
+        cfg = net.config
+        param = next(net.parameters())
+        with torch.no_grad():
+            fy, fx = (net.features(network_side(s, cfg["input"], cfg["n_wks"], int(cfg["k_eig"]), dtype=param.dtype,
+                                                device=param.device))[0].double().cpu() for s in (Y, X))
+        dy, dx = fy, fx
+    tick("features")
+    with torch_threads(1):
+        res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
+                            verts_full=X.verts, faces_full=X.faces, k_init=k_init, k_final=k_final,
+                            step=int(o["step"]), refine=zoom)
+    tick("partial")
+    out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu(),
+                      "partial" if net is None else "partial-model", tick.timings)
+    out.membership = res.membership.detach().cpu().numpy()
+    return out
 
 
 def _classical_sizes(o: dict[str, Any]) -> tuple[int, int]:

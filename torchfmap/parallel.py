@@ -1,7 +1,7 @@
 """Two CPUs for one job: a forked child process beside this one, and one BLAS thread each.
 
 The eigensolver splits a spectrum in two slices and :mod:`torchfmap.prepared` solves two shapes at
-once this way. Nothing here imports torch, so a child can be forked before torch has loaded (the
+once this way. Nothing here imports torch at import time (torch_threads imports it when used), so a child can be forked before torch has loaded (the
 command line imports torch while the bases are being solved).
 """
 from __future__ import annotations
@@ -86,3 +86,21 @@ def single_threaded_blas() -> Iterator[None]:
 
     with threadpool_limits(limits=1, user_api="blas"):
         yield
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, then restore the previous count.
+
+    For many small dense products (the partial solve's): on two cores, with a second thread
+    they ran 5.7× slower here (19.9 s against 3.5 s for one FAUST_r cut), the threads' spin and
+    hand-over costing more than they share.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -9,6 +9,7 @@ from .datasets import (
     read_pairs_file,
     read_vts,
 )
+from .partial import PartialShape, holes, plane_cut, submesh
 from .remesh import decimate, ground_truth_offset, remesh, subdivide, transfer_correspondence
 from .synthetic import (
     JOINT_NAMES,
@@ -28,4 +29,5 @@ __all__ = [
     "JOINT_NAMES", "JOINT_PARENTS", "BodyTemplate", "articulated_body", "body_template",
     "random_pose", "remesh_variant", "shape_family", "write_dataset",
     "decimate", "subdivide", "remesh", "transfer_correspondence", "ground_truth_offset",
+    "PartialShape", "plane_cut", "holes", "submesh",
 ]

@@ -1,0 +1,180 @@
+"""Partial matching on FAUST_r: a part of one pose matched to another pose of the same person.
+
+    python benchmarks/partial.py [--pairs N] [--data DIR] [--kinds cut,holes] [--model pretrained] [--no-baseline]
+
+For ``N`` pairs ``(a, b)`` of 080–099 with ``a // 10 == b // 10`` and ``a ≠ b`` (chosen
+deterministically), shape ``a`` is cut (``cut``: a plane removing 25–40 % of its area; ``holes``:
+3–6 geodesic discs removing 10–25 %, :mod:`torchfmap.data.partial`), and the part is matched to
+the whole of ``b``:
+
+- ``full pipeline``: ``torchfmap.match(part, b)``, the classical full-shape pipeline (baseline);
+- ``partial``: :func:`torchfmap.fmap.partial.match_partial` with the upper-energy WKS of
+  :func:`~torchfmap.fmap.partial.partial_wks` on ``b``'s grid (the part prepared at ``b``'s scale),
+  boundary-weighted descriptor, commutativity and orientation terms, partial ZoomOut 30 → 100;
+- with ``--model``: ``partial (model)``, the same solve driven by the network's per-vertex features;
+- ``whole a (ref.)``: the uncut ``a`` matched to ``b`` by the full pipeline, read on the part's
+  vertices: what the pair allows without partiality (a pair the full pipeline gets wrong whole is
+  hard for the partial path too).
+
+Error: for part vertex ``i`` (original vertex ``kept[i]`` of ``a``) that appears in ``a``'s
+``.vts`` at row ``r``, the exact geodesic distance on ``b`` between its predicted vertex and
+``b.vts[r]``, ÷ √area(b), averaged over such vertices, ×100 (by default over 300 of them, evenly
+spread: exact geodesics from far-off predictions are slow). Seconds are per pair, excluding the
+cut and the evaluation (bases are cached on disk after the first run).
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import torchfmap as tfm
+from torchfmap.data.datasets import read_vts
+from torchfmap.data.partial import holes, plane_cut
+from torchfmap.eval import GeodesicDistances, geodesic_error
+from torchfmap.fmap.partial import match_partial, partial_wks
+from torchfmap.prepared import PreparedShape, ensure_bases
+from torchfmap.shape import load_shape
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "FAUST_r"
+
+
+def choose_pairs(n: int) -> list[tuple[int, int]]:
+    """``n`` pairs ``(a, b)`` of 80–99, same person, ``a ≠ b``, spread over the people and poses."""
+    out = []
+    for j in range(10 * 9):  # person cycles fastest so a short list covers both people
+        person = 8 + j % 2
+        k = j // 2
+        a = 10 * person + k % 10
+        b = 10 * person + (k % 10 + 1 + (k // 10) * 3) % 10
+        if a != b and (a, b) not in out:
+            out.append((a, b))
+        if len(out) == n:
+            break
+    return out
+
+
+def make_part(shape, kind: str, seed: int):
+    rng = np.random.default_rng(seed)
+    if kind == "cut":
+        return plane_cut(shape, float(rng.uniform(0.25, 0.40)), seed=seed)
+    return holes(shape, int(rng.integers(3, 7)), float(rng.uniform(0.10, 0.25)), seed=seed)
+
+
+def ground_truth(kept: np.ndarray, vts_a: np.ndarray, vts_b: np.ndarray, n_a: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(part vertices, b vertices)``: the rows of the .vts files whose a-vertex the part kept."""
+    inv = np.full(n_a, -1, dtype=np.int64)
+    inv[kept] = np.arange(kept.size)
+    rows = np.flatnonzero(inv[vts_a] >= 0)
+    return inv[vts_a[rows]], vts_b[rows]
+
+
+def run_partial(X: PreparedShape, Y: PreparedShape, args, net=None):
+    """:func:`match_partial` of part ``Y`` (prepared at ``X``'s scale) to full ``X``: WKS on X's
+    grid (upper energies, 200-eigenpair bases) or the network's features."""
+    k = max(args.k_final, args.k_descr)
+    ensure_bases([X, Y], k)
+    bx, by = X.basis(k), Y.basis(k)
+    if net is None:
+        dy, dx = partial_wks(by.truncate(args.k_descr), bx.truncate(args.k_descr))
+    else:
+        from torchfmap.features import network_side
+
+        cfg = net.config
+        with torch.no_grad():
+            x = network_side(X, cfg["input"], cfg["n_wks"], cfg["k_eig"])
+            y = network_side(Y, cfg["input"], cfg["n_wks"], cfg["k_eig"])
+            dx, dy = net.features(x)[0].double(), net.features(y)[0].double()
+    W, _ = X.operators()
+    return match_partial(by, bx, dy, dx, stiffness_full=W, verts_part=Y.verts, faces_part=Y.faces,
+                         verts_full=X.verts, faces_full=X.faces, k_init=args.k_init, k_final=args.k_final)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=6, help="number of (a, b) pairs (default 6)")
+    ap.add_argument("--data", default=str(DATA), help="the FAUST_r folder")
+    ap.add_argument("--kinds", default="cut,holes", help="comma-separated: cut, holes")
+    ap.add_argument("--model", default=None, help="also run the partial path on a model's features (e.g. pretrained)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the full-shape pipeline")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="skip the reference row: the uncut shape a matched to b by the full pipeline")
+    ap.add_argument("--k-init", type=int, default=30)
+    ap.add_argument("--k-final", type=int, default=100)
+    ap.add_argument("--k-descr", type=int, default=200, help="eigenpairs of the WKS (classical partial path)")
+    ap.add_argument("--eval-points", type=int, default=300,
+                    help="ground-truth rows evaluated per pair, evenly spread (0: all; exact geodesics of a bad "
+                         "map cost ~70 ms a row on 5k vertices)")
+    ap.add_argument("--verbose", action="store_true", help="print every pair")
+    args = ap.parse_args()
+    root = Path(args.data)
+    if not (root / "off").is_dir():
+        raise SystemExit(f"no FAUST_r data at {root}")
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    net = tfm.load_model(args.model) if args.model else None
+    pairs = choose_pairs(args.pairs)
+    methods = ([] if args.no_baseline else ["full pipeline"]) + ["partial"] + (["partial (model)"] if net else [])
+    methods += [] if args.no_reference else ["whole a (ref.)"]
+    whole_maps: dict[tuple[int, int], np.ndarray] = {}
+    results: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    shapes, geos = {}, {}
+
+    def get(i):
+        if i not in shapes:
+            name = f"tr_reg_{i:03d}"
+            shapes[i] = (load_shape(root / "off" / f"{name}.off"), read_vts(root / "corres" / f"{name}.vts"))
+        return shapes[i]
+
+    for kind in args.kinds.split(","):
+        for p, (a, b) in enumerate(pairs):
+            (sa, vts_a), (sb, vts_b) = get(a), get(b)
+            part = make_part(sa, kind, seed=1000 * p + a * 10 + b % 10)
+            src, tgt = ground_truth(part.kept, vts_a, vts_b, sa.n_verts)
+            if args.eval_points and src.size > args.eval_points:
+                sel = np.linspace(0, src.size - 1, args.eval_points).round().astype(np.int64)
+                src, tgt = src[sel], tgt[sel]
+            if b not in geos:
+                geos[b] = GeodesicDistances(sb)
+            X = PreparedShape(sb)
+            for m in methods:
+                t = time.perf_counter()
+                if m == "full pipeline":
+                    p2p = tfm.match(part.shape, X).p2p_s2t
+                elif m == "whole a (ref.)":
+                    # The uncut shape a matched by the full pipeline, read on the part's vertices:
+                    # what the pair allows without partiality.
+                    if (a, b) not in whole_maps:
+                        whole_maps[(a, b)] = tfm.match(sa, X).p2p_s2t
+                    p2p = whole_maps[(a, b)][part.kept]
+                else:
+                    Y = PreparedShape(part.shape, scale=X.scale)
+                    if Y.n_verts != part.shape.n_verts:  # preparation must not re-index: ground truth is by index
+                        raise SystemExit(f"preparing the part changed its vertex count ({part.shape.n_verts} -> {Y.n_verts})")
+                    p2p = run_partial(X, Y, args, net if m == "partial (model)" else None).p2p_part2full.cpu().numpy()
+                sec = time.perf_counter() - t
+                err = 100 * float(np.mean(geodesic_error(sb, p2p, src, tgt, geo=geos[b])))
+                results.setdefault((kind, m), []).append((err, sec))
+                if args.verbose:
+                    print(f"  {kind:5s} {a:03d}->{b:03d} removed {100 * part.removed_fraction:4.1f}%  {m:16s} "
+                          f"err {err:6.2f}  {sec:5.1f} s", flush=True)
+    print(f"\nFAUST_r partial benchmark: {len(pairs)} pairs, mean geodesic error x100 on the target (exact, "
+          f"{args.eval_points or 'all'} ground-truth points a pair)")
+    print(f"| {'parts':5s} | {'method':16s} | {'mean':>6s} | {'median':>6s} | {'max':>6s} | {'s/pair':>6s} |")
+    print(f"|{'-' * 7}|{'-' * 18}|{'-' * 8}|{'-' * 8}|{'-' * 8}|{'-' * 8}|")
+    for (kind, m), vals in results.items():
+        e = np.array([v[0] for v in vals])
+        s = np.array([v[1] for v in vals])
+        print(f"| {kind:5s} | {m:16s} | {e.mean():6.2f} | {np.median(e):6.2f} | {e.max():6.2f} | {s.mean():6.1f} |")
+
+
+if __name__ == "__main__":
+    main()
