@@ -370,7 +370,7 @@ def test_render_faust_ground_truth(tmp_path, capsys):
     a, b = FAUST_R / "off" / "tr_reg_000.off", FAUST_R / "off" / "tr_reg_001.off"
     from torchfmap.shape import load_shape
 
-    sa, sb = load_shape(a), load_shape(b)
+    sa = load_shape(a)
     ca, cb = read_vts(FAUST_R / "corres" / "tr_reg_000.vts"), read_vts(FAUST_R / "corres" / "tr_reg_001.vts")
     _, row = cKDTree(sa.verts[ca]).query(sa.verts)
     m = tmp_path / "gt.txt"
