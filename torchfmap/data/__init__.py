@@ -10,7 +10,14 @@ from .datasets import (
     read_vts,
 )
 from .partial import PartialShape, holes, plane_cut, submesh
-from .remesh import decimate, ground_truth_offset, remesh, subdivide, transfer_correspondence
+from .remesh import (
+    decimate,
+    ground_truth_offset,
+    remesh,
+    subdivide,
+    transfer_correspondence,
+)
+from .scans import marching_cubes_remesh, scan_like, scan_like_with_info
 from .synthetic import (
     JOINT_NAMES,
     JOINT_PARENTS,
@@ -29,5 +36,5 @@ __all__ = [
     "JOINT_NAMES", "JOINT_PARENTS", "BodyTemplate", "articulated_body", "body_template",
     "random_pose", "remesh_variant", "shape_family", "write_dataset",
     "decimate", "subdivide", "remesh", "transfer_correspondence", "ground_truth_offset",
-    "PartialShape", "plane_cut", "holes", "submesh",
+    "PartialShape", "plane_cut", "holes", "submesh", "scan_like", "scan_like_with_info", "marching_cubes_remesh",
 ]
