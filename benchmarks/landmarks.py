@@ -7,8 +7,9 @@ Pairs: the FAUST_r pairs whose classical map (no landmarks) is flipped: the give
 ``test_pairs.txt`` in either direction) plus every pair among the first ``--scan`` of
 ``test_pairs.txt`` whose classical error is above ``--threshold``.
 
-Landmarks: 5 rows of the ground truth, ``r = farthest_point_sampling(A.verts[ca], 5)``, i.e.
-source vertex ``ca[r]`` ↔ target vertex ``cb[r]``.
+Landmarks: 5 rows r of the ground truth, source vertex ``ca[r]`` ↔ target vertex ``cb[r]``, the
+rows of the points ``torchfmap.sampling.geodesic_farthest_points(A.verts, A.faces, 5, candidates=ca)``
+chooses (on FAUST: head, feet, hands); ``--euclidean``: ``r = farthest_point_sampling(A.verts[ca], 5)``.
 
 Rows per pair: torchfmap classical without landmarks, with them (``torchfmap.match(...,
 landmarks=[[ca[r], cb[r]]])``), and pyFM with the same landmarks, called as
@@ -39,7 +40,7 @@ from _results import load_results
 import torchfmap as tfm
 from torchfmap.data import read_pairs_file, read_vts
 from torchfmap.eval import GeodesicDistances, geodesic_error
-from torchfmap.sampling import farthest_point_sampling
+from torchfmap.sampling import farthest_point_sampling, geodesic_farthest_points
 
 ROOT = Path(__file__).resolve().parents[1]
 EXTRA = "tr_reg_081:tr_reg_093,tr_reg_088:tr_reg_095,tr_reg_089:tr_reg_090"
@@ -68,8 +69,11 @@ def main() -> int:
     ap.add_argument("--threshold", type=float, default=8.0, help="classical error above which a pair counts as flipped")
     ap.add_argument("--extra", default=EXTRA, help="comma-separated SOURCE:TARGET pairs always included")
     ap.add_argument("--n-landmarks", type=int, default=5)
+    ap.add_argument("--euclidean", action="store_true",
+                    help="choose the landmarks by Euclidean instead of geodesic farthest-point sampling")
     ap.add_argument("--no-pyfm", action="store_true")
-    ap.add_argument("--out", default="runs/bench/landmarks.jsonl", help="per-pair results (JSON lines, resumed)")
+    ap.add_argument("--out", default=None, help="per-pair results (JSON lines, resumed; default "
+                    "runs/bench/landmarks_geodesic.jsonl, or landmarks.jsonl with --euclidean)")
     args = ap.parse_args()
     data = Path(args.data)
     if not data.exists():
@@ -90,10 +94,15 @@ def main() -> int:
         return 100 * float(geodesic_error(get(b), p2p, corr[a], corr[b], geo=geos[b]).mean())
 
     def landmarks(a, b):
-        r = farthest_point_sampling(get(a).verts[corr[a]], args.n_landmarks)
+        if args.euclidean:
+            r = farthest_point_sampling(get(a).verts[corr[a]], args.n_landmarks)
+        else:
+            row_of = {int(v): i for i, v in enumerate(corr[a])}
+            picked = geodesic_farthest_points(get(a).verts, get(a).faces, args.n_landmarks, candidates=corr[a])
+            r = np.array([row_of[int(v)] for v in picked])
         return np.stack([corr[a][r], corr[b][r]], 1)
 
-    out = Path(args.out)
+    out = Path(args.out or f"runs/bench/landmarks{'' if args.euclidean else '_geodesic'}.jsonl")
     done = load_results(out, lambda r: (r["method"], r["source"], r["target"]))
     log = open(out, "a")
 

@@ -263,3 +263,18 @@ def test_classical_flips_on_faust_are_fixed_by_five_landmarks(faust_dir):
         warnings.simplefilter("error", ShapeWarning)  # FAUST_r is clean: nothing to repair
         res = tfm.match(a, b, landmarks=np.stack([ca[rows], cb[rows]], 1))
     assert 100 * geodesic_error(b, res.p2p_s2t, ca, cb).mean() < 2.5
+
+
+def test_geodesic_farthest_points_start_at_the_tips_of_an_elongated_shape():
+    from torchfmap.sampling import geodesic_farthest_points
+
+    m = trimesh.creation.icosphere(subdivisions=3)
+    v = np.asarray(m.vertices) * np.array([3.0, 1.0, 0.7])
+    picked = geodesic_farthest_points(v, np.asarray(m.faces), 4)
+    assert len(set(picked.tolist())) == 4
+    x = v[picked[:2], 0]
+    assert x.min() < -2.8 and x.max() > 2.8  # the two ends of the long axis (|x| ≤ 3) come first
+    only = np.arange(0, len(v), 5)
+    assert np.isin(geodesic_farthest_points(v, np.asarray(m.faces), 3, candidates=only), only).all()
+    with pytest.raises(ValueError, match="n_samples"):
+        geodesic_farthest_points(v, np.asarray(m.faces), 0)

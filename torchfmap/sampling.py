@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["farthest_point_sampling"]
+__all__ = ["farthest_point_sampling", "geodesic_farthest_points"]
 
 
 def farthest_point_sampling(verts: np.ndarray, n_samples: int, start: int = 0) -> np.ndarray:
@@ -29,3 +29,33 @@ def farthest_point_sampling(verts: np.ndarray, n_samples: int, start: int = 0) -
         j = int(dist.argmax())
         idx[i] = j
     return idx
+
+
+def geodesic_farthest_points(verts: np.ndarray, faces: np.ndarray, n_samples: int,
+                             candidates: np.ndarray | None = None) -> np.ndarray:
+    """``[n_samples]`` vertex indices spread by geodesic farthest-point sampling (heat method,
+    ``potpourri3d``), for choosing landmarks: intrinsic, so a bent pose gets the same points.
+
+    The first point is the candidate farthest from ``candidates[0]`` (an extremity), each next one
+    the candidate farthest from those chosen. On FAUST humans the first five are the head, the
+    feet and the hands; Euclidean sampling of a pose with the hands low can leave a foot out.
+
+    Args:
+        verts: ``[n, 3]``; faces: ``[m, 3]`` (a mesh); n_samples: how many.
+        candidates: ``[c]`` vertex indices to choose among (default all).
+    """
+    import potpourri3d as pp3d
+
+    cand = np.arange(verts.shape[0]) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    if not 1 <= n_samples <= cand.shape[0]:
+        raise ValueError(f"n_samples must lie in [1, {cand.shape[0]}], got {n_samples}")
+    solver = pp3d.MeshHeatMethodDistanceSolver(np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64))
+    dist = solver.compute_distance(int(cand[0]))
+    picked: list[int] = []
+    for i in range(n_samples):
+        j = int(cand[int(np.argmax(dist[cand]))])
+        picked.append(j)
+        if i + 1 < n_samples:
+            d_j = solver.compute_distance(j)
+            dist = d_j if i == 0 else np.minimum(dist, d_j)  # the sweep from candidates[0] only finds the first
+    return np.asarray(picked, dtype=np.int64)
