@@ -181,8 +181,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         res = _learned(X, Y, load_model(model), o, tick, lm)
     res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]  # every vertex as given (identity for clean shapes)
     if landmarks is not None:
-        given = np.asarray(landmarks, dtype=np.int64)
-        res.p2p_s2t[given[:, 0]] = given[:, 1]
+        pairs = np.asarray(landmarks, dtype=np.int64)
+        res.p2p_s2t[pairs[:, 0]] = pairs[:, 1]
     return res
 
 
@@ -206,7 +206,7 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     k_final = (100 if o["k_final"] == "auto" else int(o["k_final"])) if zoom else k_init
     if k_init < 1 or k_final < k_init:
         raise ValueError(f"partial matching needs 1 <= k_init <= k_final, got k_init={k_init}, k_final={k_final}")
-    k_x = max(PARTIAL_BASIS, k_final)
+    k_x = max(min(PARTIAL_BASIS, X.n_verts - 1), k_final)  # small meshes: the basis they allow
     X.check_k(k_x, "k_final")
     k_y = min(k_x, Y.n_verts - 1)
     ensure_bases([X], k_x)

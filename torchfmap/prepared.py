@@ -369,10 +369,10 @@ def landmark_vertices(landmarks: Any, source: PreparedShape, target: PreparedSha
         _, first, counts = np.unique(core, return_index=True, return_counts=True)
         if (counts > 1).any():
             dup = core[first[np.argmax(counts > 1)]]
-            rows = np.flatnonzero(core == dup)[:2] + 1
-            same = "is repeated" if idx[rows[0] - 1] == idx[rows[1] - 1] else "and another stand for one vertex"
-            raise ValueError(f"landmarks {rows[0]} and {rows[1]}: {what} vertex {idx[rows[0] - 1]} {same} "
-                             f"(each landmark needs its own {what} vertex)")
+            r0, r1 = np.flatnonzero(core == dup)[:2]
+            same = (f"{what} vertex {idx[r0]} is repeated" if idx[r0] == idx[r1] else
+                    f"{what} vertices {idx[r0]} and {idx[r1]} are one vertex once duplicates are welded")
+            raise ValueError(f"landmarks {r0 + 1} and {r1 + 1}: {same} (each landmark needs its own {what} vertex)")
     return source.to_core[lm[:, 0]], target.to_core[lm[:, 1]]
 
 
