@@ -1,6 +1,7 @@
 """Partial matching on FAUST_r: a part of one pose matched to another pose of the same person.
 
     python benchmarks/partial.py [--pairs N] [--data DIR] [--kinds cut,holes] [--model pretrained] [--no-baseline]
+                                 [--candidates auto|none]
 
 For ``N`` pairs ``(a, b)`` of 080–099 with ``a // 10 == b // 10`` and ``a ≠ b`` (chosen
 deterministically), shape ``a`` is cut (``cut``: a plane removing 25–40 % of its area; ``holes``:
@@ -10,7 +11,9 @@ the whole of ``b``:
 - ``full pipeline``: ``torchfmap.match(part, b)``, the classical full-shape pipeline (baseline);
 - ``partial``: :func:`torchfmap.fmap.partial.match_partial` with the upper-energy WKS of
   :func:`~torchfmap.fmap.partial.partial_wks` on ``b``'s grid (the part prepared at ``b``'s scale),
-  boundary-weighted descriptor, commutativity and orientation terms, partial ZoomOut 30 → 100;
+  boundary-weighted descriptor, commutativity and orientation terms, partial ZoomOut 30 → 100, by
+  default 3 candidates (``k_init``, WKS energy range) selected by metric distortion + orientation
+  (``--candidates none``: the single solve);
 - with ``--model``: ``partial (model)``, the same solve driven by the network's per-vertex features;
 - ``whole a (ref.)``: the uncut ``a`` matched to ``b`` by the full pipeline, read on the part's
   vertices: what the pair allows without partiality (a pair the full pipeline gets wrong whole is
@@ -95,8 +98,10 @@ def run_partial(X: PreparedShape, Y: PreparedShape, args, net=None):
             y = network_side(Y, cfg["input"], cfg["n_wks"], cfg["k_eig"])
             dx, dy = net.features(x)[0].double(), net.features(y)[0].double()
     W, _ = X.operators()
+    cand = None if args.candidates == "none" else args.candidates
     return match_partial(by, bx, dy, dx, stiffness_full=W, verts_part=Y.verts, faces_part=Y.faces,
-                         verts_full=X.verts, faces_full=X.faces, k_init=args.k_init, k_final=args.k_final)
+                         verts_full=X.verts, faces_full=X.faces, k_init=args.k_init, k_final=args.k_final,
+                         candidates=cand)
 
 
 def main() -> None:
@@ -110,6 +115,9 @@ def main() -> None:
                     help="skip the reference row: the uncut shape a matched to b by the full pipeline")
     ap.add_argument("--k-init", type=int, default=30)
     ap.add_argument("--k-final", type=int, default=100)
+    ap.add_argument("--candidates", default="auto", choices=["auto", "none"],
+                    help="match_partial's candidates: 'auto' (several solves, selected by metric distortion and "
+                         "orientation) or 'none' (one solve, as before)")
     ap.add_argument("--k-descr", type=int, default=200, help="eigenpairs of the WKS (classical partial path)")
     ap.add_argument("--eval-points", type=int, default=300,
                     help="ground-truth rows evaluated per pair, evenly spread (0: all; exact geodesics of a bad "

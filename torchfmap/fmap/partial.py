@@ -36,6 +36,13 @@ everywhere; with ideal descriptors (the full shape's, pulled back) the same solv
 operators of a part pushed the map towards the left–right flip (hence
 :func:`weighted_orientation_operators`).
 
+Which ``k_init`` and WKS energy range avoid that failure (a whole region, often a limb, sent to
+the wrong place) varies from cut to cut, so :func:`match_partial` by default solves a few
+candidates (:data:`AUTO_CANDIDATES`) and keeps the one with the lowest ground-truth-free
+:func:`candidate_score`: the metric distortion of the map (heat-method geodesics on both meshes)
+plus a small orientation term (:func:`~torchfmap.symmetry.orientation_score`, which rejects
+left–right flips, isometries the distortion cannot see).
+
 Everything is float64-safe and device-agnostic (tensors follow the bases' dtype and device); the
 features are any per-vertex functions (spectral descriptors or a network's features).
 """
@@ -57,10 +64,13 @@ from .solve import (
 __all__ = [
     "PartialResult",
     "area_ratio",
+    "AUTO_CANDIDATES",
     "boundary_weights",
+    "candidate_score",
     "estimate_rank",
     "match_partial",
     "membership_from_pointmap",
+    "metric_distortion",
     "partial_pointmap",
     "partial_wks",
     "partial_zoomout",
@@ -90,6 +100,7 @@ class PartialResult:
     rank: int
     area_ratio: float
     timings: dict[str, float] = field(default_factory=dict)
+    candidates: list[dict] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------------- rank and slant
@@ -199,7 +210,11 @@ def weighted_orientation_operators(verts: np.ndarray, faces: np.ndarray, descr: 
     # Φᵀ M diag(w) h for a per-face h: each face gives a third of its (weighted) area to its corners.
     phi_face = (phi[f[:, 0]] + phi[f[:, 1]] + phi[f[:, 2]]) / 3.0  # [m, k]
     left = phi_face * (0.5 * dbl * fw)[:, None]  # [m, k]
-    ops = np.einsum("mk,mad,mal->dkl", left, rot_f, grad_phi, optimize=True)
+    # Σ_m left[m,k] Σ_a rot_f[m,a,d] grad_phi[m,a,l], as one matrix product (~7× faster than a
+    # three-operand einsum on 10k faces).
+    inner = np.einsum("mad,mal->mdl", rot_f, grad_phi)  # [m, d, k]
+    ops = (left.T @ inner.reshape(m, -1)).reshape(left.shape[1], inner.shape[1], inner.shape[2]).transpose(1, 0, 2)
+    ops = np.ascontiguousarray(ops)
     return torch.as_tensor(ops, dtype=evecs.dtype, device=evecs.device)
 
 
@@ -505,8 +520,71 @@ def partial_zoomout(
     return C, p2p, v_final
 
 
+
+# ------------------------------------------------------------------------------ candidate selection
+def metric_distortion(p2p_yx: np.ndarray | torch.Tensor, verts_part, faces_part, verts_full, faces_full, *,
+                      n_samples: int = 30, solvers: tuple | None = None) -> float:
+    """Mean ``|d_Y(s, y) − d_X(T(s), T(y))|`` over ``n_samples`` farthest-point samples ``s`` of the
+    part and all part vertices ``y`` (heat-method geodesics, units of the meshes): how far the map
+    ``T`` (``p2p_yx``) is from an isometry. No ground truth.
+
+    A region sent to the wrong place (a swapped limb) distorts distances from the samples a lot;
+    a left–right flip of the whole part does not (it is an isometry), which is what
+    :func:`~torchfmap.symmetry.orientation_score` sees. ``solvers``: ``(part, full)`` heat solvers
+    (``potpourri3d.MeshHeatMethodDistanceSolver``) to share between calls.
+    """
+    from ..sampling import farthest_point_sampling
+
+    p2p = np.asarray(p2p_yx.detach().cpu() if isinstance(p2p_yx, torch.Tensor) else p2p_yx, dtype=np.int64)
+    vy = _np(verts_part)
+    sy, sx = solvers if solvers is not None else _heat_solvers(verts_part, faces_part, verts_full, faces_full)
+    s = farthest_point_sampling(vy, min(n_samples, vy.shape[0]))
+    dy = np.stack([sy.compute_distance(int(i)) for i in s])
+    dx = np.stack([sx.compute_distance(int(j)) for j in p2p[s]])
+    return float(np.abs(dy - dx[:, p2p]).mean())
+
+
+def _np(a, dtype=np.float64) -> np.ndarray:
+    return np.asarray(a.detach().cpu() if isinstance(a, torch.Tensor) else a, dtype=dtype)
+
+
+def _prepared_meshes(verts_part, faces_part, verts_full, faces_full) -> tuple:
+    from ..prepared import PreparedShape
+    from ..shape import Shape
+
+    return tuple(PreparedShape(Shape(_np(v), _np(f, np.int64)), cache=False)
+                 for v, f in ((verts_part, faces_part), (verts_full, faces_full)))
+
+
+def _heat_solvers(verts_part, faces_part, verts_full, faces_full) -> tuple:
+    import potpourri3d as pp3d
+
+    return (pp3d.MeshHeatMethodDistanceSolver(_np(verts_part), _np(faces_part, np.int64)),
+            pp3d.MeshHeatMethodDistanceSolver(_np(verts_full), _np(faces_full, np.int64)))
+
+
+def candidate_score(p2p_yx, verts_part, faces_part, verts_full, faces_full, *, n_samples: int = 30,
+                    w_orientation: float = 0.1, solvers: tuple | None = None,
+                    prepared: tuple | None = None) -> tuple[float, float, float]:
+    """``(score, distortion, orientation)`` of a part → full map, lower score better:
+    :func:`metric_distortion` (÷ √area of the full shape) ``+ w_orientation · (1 − orientation)``
+    with :func:`~torchfmap.symmetry.orientation_score` (share of the part whose image keeps its
+    orientation). ``solvers``: see :func:`metric_distortion`; ``prepared``: ``(part, full)``
+    :class:`~torchfmap.PreparedShape` of the meshes, to share between calls."""
+    from ..symmetry import orientation_score
+
+    p2p = _np(p2p_yx, np.int64)
+    d = metric_distortion(p2p, verts_part, faces_part, verts_full, faces_full, n_samples=n_samples, solvers=solvers)
+    vx, fx = _np(verts_full), _np(faces_full, np.int64)
+    e1, e2 = vx[fx[:, 1]] - vx[fx[:, 0]], vx[fx[:, 2]] - vx[fx[:, 0]]
+    d /= math.sqrt(0.5 * float(np.linalg.norm(np.cross(e1, e2), axis=1).sum()))
+    if prepared is None:
+        prepared = _prepared_meshes(verts_part, faces_part, verts_full, faces_full)
+    o = orientation_score(p2p, *prepared)
+    return d + w_orientation * (1.0 - o), d, o
+
 # ------------------------------------------------------------------------------------ entry point
-def match_partial(
+def _match_partial_one(
     basis_part, basis_full, desc_part: torch.Tensor, desc_full: torch.Tensor, *,
     stiffness_full=None,
     verts_part: np.ndarray | None = None, faces_part: np.ndarray | None = None,
@@ -518,7 +596,7 @@ def match_partial(
     w_pull: float = 1.0, w_push: float = 1.0, w_lap: float = 0.1, w_slant: float = 0.1,
     w_orient: float = 1.0, w_dcomm: float = 1.0, w_smooth: float = 0.1, w_area: float = 1.0, refine: bool = True,
 ) -> PartialResult:
-    """Match a part Y to a full shape X: for each part vertex, its full vertex.
+    """One solve + refinement of :func:`match_partial` (no candidates). Match a part Y to a full shape X: for each part vertex, its full vertex.
 
     Args:
         basis_part, basis_full: objects with ``evals`` ``[K]``, ``evecs`` ``[n, K]``, ``mass``
@@ -601,3 +679,86 @@ def match_partial(
                                     k_final=k_final, step=step)
     tick("refine")
     return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, timings)
+
+
+# Candidates of :func:`match_partial`: ``(k_init, first WKS energy)``; ``None``: the ``k_init``, the
+# descriptors given.
+AUTO_CANDIDATES: tuple[tuple[int | None, int | None], ...] = ((None, None), (30, 60), (40, 20))
+
+
+def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: torch.Tensor, *,
+                  candidates: str | tuple | list | None = "auto", n_score_samples: int = 30,
+                  w_orientation_score: float = 0.1, **kwargs) -> PartialResult:
+    """Match a part Y to a full shape X: for each part vertex, its full vertex.
+
+    Runs the solve + partial ZoomOut of :func:`_match_partial_one` (all its keyword arguments
+    are accepted: bases, meshes, weights, ``k_init``, ``k_final``…) for several candidates and keeps
+    the one with the lowest :func:`candidate_score` (metric distortion of the map, heat-method
+    geodesics on both meshes, plus ``w_orientation_score · (1 − orientation score)``): no ground
+    truth. The typical failure of a single solve is a whole region sent to the wrong place (a
+    swapped limb, a flipped region), and which ``k_init`` and WKS energy range avoid it varies
+    from cut to cut; a wrong region distorts geodesic distances, a left–right flip reverses the
+    orientation.
+
+    Args:
+        candidates: ``"auto"`` (:data:`AUTO_CANDIDATES`, only for the classical descriptors
+            ``partial_wks(basis_part, basis_full)``; other features get one solve), a sequence of ``(k_init, first)`` pairs,
+            ``first`` the first WKS energy of :func:`partial_wks` on these bases (``None``: the
+            descriptors given; ``k_init`` ``None``: the one given), or ``None``: one solve with the
+            descriptors given. Energy candidates are used only when the descriptors given are
+            ``partial_wks(basis_part, basis_full)`` and no ``orient_ops``/``dcomm_ops`` are given
+            (else the descriptors given), and selection
+            needs both meshes (else one solve).
+        n_score_samples: farthest-point samples of the part for the distortion.
+        w_orientation_score: weight of the orientation term in the score.
+
+    Returns:
+        :class:`PartialResult` of the selected candidate; its ``candidates`` lists every candidate's
+        ``k_init``, ``first``, ``score``, ``distortion``, ``orientation`` and ``seconds``.
+    """
+    import time
+
+    meshes = [kwargs.get(k) for k in ("verts_part", "faces_part", "verts_full", "faces_full")]
+    if candidates is None or any(m is None for m in meshes):
+        return _match_partial_one(basis_part, basis_full, desc_part, desc_full, **kwargs)
+    auto = isinstance(candidates, str) and candidates == "auto"
+    specs = list(AUTO_CANDIDATES if auto else candidates)
+    k_given = int(kwargs.pop("k_init", 30))
+    wks_ok = False
+    given_ops = kwargs.get("orient_ops") is not None or kwargs.get("dcomm_ops") is not None
+    if any(f is not None for _, f in specs) and not given_ops:  # given operators belong to the given features
+        try:
+            ref_part, ref_full = partial_wks(basis_part, basis_full)
+            wks_ok = (ref_part.shape == desc_part.shape and ref_full.shape == desc_full.shape
+                      and torch.allclose(ref_full.to(desc_full), desc_full, rtol=1e-6, atol=1e-9)
+                      and torch.allclose(ref_part.to(desc_part), desc_part, rtol=1e-6, atol=1e-9))
+        except Exception:  # bases too small for the WKS grid: keep the descriptors given
+            wks_ok = False
+    if auto and not wks_ok:  # other features (a network's): the single solve they were tuned for
+        return _match_partial_one(basis_part, basis_full, desc_part, desc_full, k_init=k_given, **kwargs)
+    seen, runs = set(), []
+    for k_init, first in specs:
+        k_init = k_given if k_init is None else int(k_init)
+        first = first if wks_ok else None
+        if (k_init, first) not in seen:
+            seen.add((k_init, first))
+            runs.append((k_init, first))
+    solvers, prepared = _heat_solvers(*meshes), _prepared_meshes(*meshes)
+    best, best_score, report = None, math.inf, []
+    for k_init, first in runs:
+        t = time.perf_counter()
+        dy, dx = (desc_part, desc_full) if first is None else partial_wks(basis_part, basis_full, first=first)
+        res = _match_partial_one(basis_part, basis_full, dy, dx, k_init=k_init, **kwargs)
+        if len(runs) > 1:
+            score, dist, orient = candidate_score(res.p2p_part2full, *meshes, n_samples=n_score_samples,
+                                                  w_orientation=w_orientation_score, solvers=solvers,
+                                                  prepared=prepared)
+        else:
+            score = dist = orient = float("nan")
+        report.append({"k_init": k_init, "first": first, "score": score, "distortion": dist,
+                       "orientation": orient, "seconds": time.perf_counter() - t})
+        if best is None or score < best_score:
+            best, best_score = res, score
+    best.candidates = report
+    best.timings["candidates"] = sum(r["seconds"] for r in report)
+    return best
