@@ -17,8 +17,10 @@ first ``--limit`` of them (default: 8 pairs, spread over the 20 test shapes).
     geodesics on the CLEAN target for the source's original vertices. The same pairs clean give the
     reference rows.
 (b) **Marching-cubes remeshes**: both shapes through :func:`torchfmap.data.scans.marching_cubes_remesh`
-    (voxels of 5 mm on the 1 m body, Gaussian σ = 1 voxel, decimated to about 5000 vertices, one small
-    floating blob: 2 components). Ground truth by nearest vertex: each original source vertex
+    (signed distance on a 2.5 mm grid of the 1 m body, its sign the exact winding number, parts
+    closer than 2.5 voxels pushed apart first so that none fuses; marching cubes at the zero level,
+    decimated to about 5000 vertices, one small floating blob: 2 components; the body checked to keep
+    the input's genus 0 with no pinched vertex, the grid refined if not). Ground truth by nearest vertex: each original source vertex
     is represented by its nearest new vertex (on the body), each new target vertex by its nearest
     original target vertex; errors on the clean target. "transfer floor" is the error of the true
     map seen through these two transfers (the quantisation the ground truth itself adds).

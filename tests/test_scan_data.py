@@ -78,3 +78,33 @@ def test_marching_cubes_remesh_closed_two_components():
     # no decimation, no piece: one component, many more vertices
     fine, _ = marching_cubes_remesh(s, pitch=0.02, n_verts=None, extra_piece=False)
     assert count_components(fine) == 1 and fine.n_verts > new.n_verts
+
+
+def test_topology_counts_genus_and_pinched_vertices():
+    from torchfmap.data.scans import topology
+
+    t = trimesh.creation.torus(major_radius=1.0, minor_radius=0.3)
+    top = topology(np.asarray(t.faces))
+    assert top["components"] == 1 and top["euler"] == 0 and top["genus"] == 1 and top["pinched"] == 0
+    a = trimesh.creation.icosphere(subdivisions=1)
+    va, fa = np.asarray(a.vertices), np.asarray(a.faces)
+    assert topology(fa) == {"components": 1, "euler": 2, "genus": 0.0, "pinched": 0, "boundary_edges": 0,
+                            "non_manifold_edges": 0}
+    # two spheres glued at one vertex: one component, a pinched vertex, Euler characteristic 3
+    fb = fa + len(va)
+    fb[fb == len(va)] = 0
+    top = topology(np.vstack([fa, fb]))
+    assert top["components"] == 1 and top["pinched"] == 1 and top["euler"] == 3
+
+
+def test_marching_cubes_remesh_keeps_genus_of_nearly_touching_parts():
+    pytest.importorskip("skimage")
+    pytest.importorskip("fast_simplification")
+    from torchfmap.data.scans import topology
+
+    # a torus whose hole is about two voxels wide: a dilated, smoothed occupancy would close it
+    t = trimesh.creation.torus(major_radius=0.5, minor_radius=0.47, major_sections=48, minor_sections=24)
+    s = Shape(np.asarray(t.vertices, dtype=np.float64), np.asarray(t.faces, dtype=np.int64), name="torus")
+    new, _ = marching_cubes_remesh(s, pitch=0.03, extra_piece=False)
+    top = topology(new.faces, new.n_verts)
+    assert top["genus"] == 1 and top["pinched"] == 0 and top["components"] == 1
