@@ -207,7 +207,8 @@ def test_cli_matches_multi_component_meshes_with_one_warning_line(tmp_path, caps
                  "--k-init", "10", "--k-final", "30"]) == 0
     err = capsys.readouterr().err.splitlines()
     warn = [line for line in err if line.startswith("torchfmap: warning:")]
-    assert len(warn) == 2 and "a.off" in warn[0] and "4 connected components" in warn[0], err
+    on_a = [line for line in warn if "a.off" in line]
+    assert len(warn) == 2 and len(on_a) == 1 and "4 connected components" in on_a[0], err
     assert len(np.loadtxt(out, dtype=np.int64)) == src.n_verts
 
 
