@@ -157,13 +157,23 @@ def plane_cut(shape: Shape, fraction: float, normal: np.ndarray | None = None, s
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"fraction must lie in (0, 1), got {fraction}")
     rng = np.random.default_rng(seed)
+
+    def scores():
+        for _ in range(1 if normal is not None else tries):
+            n = rng.normal(size=3) if normal is None else np.asarray(normal, dtype=np.float64)
+            # −height along the normal: the highest vertices (score < t) are removed.
+            score = -(shape.verts @ (n / np.linalg.norm(n)))
+            yield score, float(score.min()) - 1e-9, float(score.max()) + 1e-9
+
+    return _closest_fit(shape, scores(), fraction, tol)
+
+
+def _closest_fit(shape: Shape, scores, fraction: float, tol: float) -> PartialShape:
+    """The cut of the first ``(score, lo, hi)`` whose fitted threshold removes ``fraction`` of the
+    area to within ``tol``, else of the closest one."""
     best = None
-    for _ in range(1 if normal is not None else tries):
-        n = rng.normal(size=3) if normal is None else np.asarray(normal, dtype=np.float64)
-        n = n / np.linalg.norm(n)
-        # score = −height along the normal: the highest vertices (score < t) are removed.
-        score = -(shape.verts @ n)
-        got, part, kept = _fit_threshold(shape, score, fraction, float(score.min()) - 1e-9, float(score.max()) + 1e-9)
+    for score, lo, hi in scores:
+        got, part, kept = _fit_threshold(shape, score, fraction, lo, hi)
         if best is None or abs(got - fraction) < abs(best[0] - fraction):
             best = (got, part, kept)
         if abs(got - fraction) <= tol:
@@ -204,18 +214,15 @@ def holes(shape: Shape, n_holes: int, fraction: float, seed: int = 0, tol: float
         raise ValueError(f"n_holes must be at least 1, got {n_holes}")
     rng = np.random.default_rng(seed)
     graph = _edge_graph(shape)
-    best = None
-    for _ in range(tries):
-        centres = [int(rng.integers(shape.n_verts))]
-        dist = dijkstra(graph, indices=centres[0])
-        for _ in range(n_holes - 1):
-            pool = rng.random(shape.n_verts) < 0.5
-            centres.append(int(np.argmax(np.where(pool, dist, -1.0))))
-            dist = np.minimum(dist, dijkstra(graph, indices=centres[-1]))
-        got, part, kept = _fit_threshold(shape, dist, fraction, 0.0, float(dist.max()))
-        if best is None or abs(got - fraction) < abs(best[0] - fraction):
-            best = (got, part, kept)
-        if abs(got - fraction) <= tol:
-            break
-    got, part, kept = best  # type: ignore[misc]
-    return PartialShape(part, kept, float(got))
+
+    def scores():
+        for _ in range(tries):
+            centres = [int(rng.integers(shape.n_verts))]
+            dist = dijkstra(graph, indices=centres[0])
+            for _ in range(n_holes - 1):
+                pool = rng.random(shape.n_verts) < 0.5
+                centres.append(int(np.argmax(np.where(pool, dist, -1.0))))
+                dist = np.minimum(dist, dijkstra(graph, indices=centres[-1]))
+            yield dist, 0.0, float(dist.max())
+
+    return _closest_fit(shape, scores(), fraction, tol)
