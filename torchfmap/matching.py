@@ -25,7 +25,6 @@ from __future__ import annotations
 import copy
 import math
 import os
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +43,7 @@ from .learned import load_model, zoomout_size
 from .parallel import torch_threads
 from .prepared import PreparedShape, ensure_bases, landmark_vertices, prepare
 from .shape import Shape
+from .timing import StageTimer
 
 __all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICAL_DEFAULTS", "MODEL_DEFAULTS"]
 
@@ -77,20 +77,6 @@ class MatchResult:
     timings: dict[str, float] = field(default_factory=dict)
     scores: dict[str, float] = field(default_factory=dict)
     membership: np.ndarray | None = None
-
-
-class _Timer:
-    def __init__(self, verbose: bool) -> None:
-        self.timings: dict[str, float] = {}
-        self.verbose = verbose
-        self.t = time.perf_counter()
-
-    def __call__(self, name: str) -> None:
-        now = time.perf_counter()
-        self.timings[name] = self.timings.get(name, 0.0) + now - self.t
-        if self.verbose:
-            print(f"  {name:<12s} {now - self.t:7.3f} s")
-        self.t = now
 
 
 def match(source: Any, target: Any, model: Any = None, *, descriptors: str | None = None, n_descr: int | None = None,
@@ -160,7 +146,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         check_partial_options(given, landmarks is not None)
         given["k_init"] = None  # the partial solve reads it below, not as a classical option
     o = resolve_options(model is not None, given)
-    tick = _Timer(verbose)
+    tick = StageTimer(verbose)
     if partial:
         X = prepare(target, cache=cache)
         Y = _at_scale(source, X, cache)
@@ -197,7 +183,7 @@ def _at_scale(source: Any, full: PreparedShape, cache: bool) -> PreparedShape:
     return PreparedShape(source, scale=full.scale, cache=cache)
 
 
-def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o: dict[str, Any], tick: _Timer,
+def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o: dict[str, Any], tick: StageTimer,
              k_init: int) -> MatchResult:
     """Part Y → full X by :func:`~torchfmap.fmap.partial.match_partial` (results on the prepared shapes)."""
     from .fmap.partial import match_partial, partial_wks
@@ -279,7 +265,7 @@ def _landmark_descriptors(s: PreparedShape, idx: np.ndarray, k: int) -> torch.Te
     return d / torch.sqrt((b.mass[:, None] * d**2).sum(0)).clamp_min(torch.finfo(d.dtype).tiny)
 
 
-def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Timer,
+def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: StageTimer,
                lm: tuple[np.ndarray, np.ndarray] | None = None):
     """``(C [k, k], p2p [n_y])`` of the classical pipeline (float64); ``lm``: landmark vertices
     ``(on Y, on X)`` of the prepared shapes."""
@@ -322,7 +308,7 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: _Tim
     return C, p2p
 
 
-def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: _Timer,
+def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: StageTimer,
              lm: tuple[np.ndarray, np.ndarray] | None = None) -> MatchResult:
     cfg = net.config
     k, k_eig = int(cfg["k"] if o["k"] is None else o["k"]), int(cfg["k_eig"])

@@ -30,7 +30,6 @@ the figures in this project's tables).
 """
 from __future__ import annotations
 
-import time
 import warnings
 from dataclasses import dataclass, field
 from collections.abc import Sequence
@@ -43,6 +42,7 @@ import torch
 from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
 from .fmap.solve import orientation_operators, solve_fmap
 from .prepared import PreparedShape, ensure_bases, prepare
+from .timing import StageTimer
 
 __all__ = ["SymmetryResult", "symmetry_map", "asymmetry", "FlipReport", "flip_check", "orientation_score",
            "vertex_normals"]
@@ -171,16 +171,7 @@ def symmetry_map(
     """
     from .eval import GeodesicDistances
 
-    timings: dict[str, float] = {}
-    t = time.perf_counter()
-
-    def tick(name: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + now - t
-        if verbose:
-            print(f"  {name:<12s} {now - t:7.3f} s")
-        t = now
+    tick = StageTimer(verbose)
 
     X = _mesh(shape)
     sizes = [int(k_init)] if isinstance(k_init, (int, np.integer)) else [int(k) for k in k_init]
@@ -228,7 +219,7 @@ def symmetry_map(
     invol = float(np.mean(np.linalg.norm(X.verts - X.verts[p2p[p2p]], axis=1) < 0.02))
     to_core, from_core = _core_maps(X)
     return SymmetryResult(from_core[p2p[to_core]], C, distortion[to_core] if compute_asymmetry else None,
-                          fixed, invol, k, timings)
+                          fixed, invol, k, tick.timings)
 
 
 def _core_maps(X: PreparedShape) -> tuple[np.ndarray, np.ndarray]:

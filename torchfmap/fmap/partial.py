@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..timing import StageTimer
 from .convert import knn
 from .solve import (
     _effective_descriptors,
@@ -625,16 +626,7 @@ def _match_partial_one(
     Returns:
         :class:`PartialResult` (``p2p_part2full`` on the bases' device).
     """
-    import time
-
-    t0 = time.perf_counter()
-    timings: dict[str, float] = {}
-
-    def tick(name: str) -> None:
-        nonlocal t0
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + now - t0
-        t0 = now
+    tick = StageTimer()
 
     ex, Phx, mx = basis_full.evals, basis_full.evecs, basis_full.mass
     dt, dev = Phx.dtype, Phx.device
@@ -678,7 +670,7 @@ def _match_partial_one(
         C, p2p, v = partial_zoomout(C, Phx, mx, ex, Phy, my, ey, membership=v if n_alternations else None,
                                     k_final=k_final, step=step)
     tick("refine")
-    return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, timings)
+    return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, tick.timings)
 
 
 # Candidates of :func:`match_partial`: ``(k_init, first WKS energy)``; ``None``: the ``k_init``, the
