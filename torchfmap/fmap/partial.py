@@ -34,7 +34,7 @@ everywhere; with ideal descriptors (the full shape's, pulled back) the same solv
 1.4 (×100 geodesic error) where the real part's WKS give 4–40 depending on the cut, hence
 :func:`partial_wks` (upper energies only) and the boundary weights. Unweighted orientation
 operators of a part pushed the map towards the left–right flip (hence
-:func:`weighted_orientation_operators`).
+:func:`~torchfmap.fmap.orientation_operators` with the part's ``weights``).
 
 Which ``k_init`` and WKS energy range avoid that failure (a whole region, often a limb, sent to
 the wrong place) varies from cut to cut, so :func:`match_partial` by default solves a few
@@ -60,6 +60,7 @@ from .solve import (
     _effective_descriptors,
     descriptor_commutativity_operators,
     laplacian_mask,
+    orientation_operators,
 )
 
 __all__ = [
@@ -78,7 +79,6 @@ __all__ = [
     "slant_mask",
     "solve_partial_fmap",
     "update_membership",
-    "weighted_orientation_operators",
 ]
 
 
@@ -177,48 +177,6 @@ def boundary_weights(verts: np.ndarray | torch.Tensor, faces: np.ndarray | torch
     return torch.as_tensor(np.maximum(floor, 1.0 - np.exp(-(d / radius) ** 2)), dtype=torch.float64)
 
 
-def weighted_orientation_operators(verts: np.ndarray, faces: np.ndarray, descr: torch.Tensor, evecs: torch.Tensor,
-                                   weights: torch.Tensor | None = None) -> torch.Tensor:
-    """Orientation operators ``[d, k, k]`` (Ren et al. 2018) with the part's data weights:
-    ``O_f = Φᵀ M diag(w) ⟨n × ∇f, ∇Φ⟩`` (per face: the mean weight of its corners).
-
-    With ``weights=None`` this is :func:`~torchfmap.fmap.orientation_operators`. Near a cut a
-    part's descriptors have large, meaningless gradients: unweighted, the ground-truth map broke
-    the commutativity ~8× more than ``‖C O_x‖`` itself (FAUST_r 080 cut by 26 %), so the term
-    pushed towards the symmetric flip; weighted it measures only the part's interior, matching
-    the ``Q C O_x`` side of :func:`solve_partial_fmap` (``Q = Φ_yᵀ M_y diag(w) Φ_y``).
-
-    Args:
-        verts ``[n, 3]``, faces ``[m, 3]``; descr ``[n, d]``; evecs ``[n, k]``; weights ``[n]`` or ``None``.
-    """
-    v = np.asarray(verts, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    m = f.shape[0]
-    nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    dbl = np.linalg.norm(nrm, axis=1)
-    normal = nrm / dbl[:, None]
-    # ∇ of the linear interpolant in a face: Σ_c g_c (n × e_c) / 2A, e_c the edge facing corner c;
-    # rot90(∇g) = n × ∇g = −Σ_c g_c e_c / 2A (no cross product needed for the rotated gradient).
-    edges = [v[f[:, (c + 2) % 3]] - v[f[:, (c + 1) % 3]] for c in range(3)]  # e_c, each [m, 3]
-    grad_w = [np.cross(normal, e) / dbl[:, None] for e in edges]
-    phi = evecs.detach().cpu().numpy().astype(np.float64)
-    fd = descr.detach().cpu().numpy().astype(np.float64)
-    grad_phi = sum(grad_w[c][:, :, None] * phi[f[:, c]][:, None, :] for c in range(3))  # [m, 3, k]
-    grad_f = sum(grad_w[c][:, :, None] * fd[f[:, c]][:, None, :] for c in range(3))  # [m, 3, d]
-    rot_f = np.cross(normal[:, :, None], grad_f, axisa=1, axisb=1, axisc=1)  # n × ∇f, [m, 3, d]
-    fw = np.ones(m) if weights is None else np.asarray(weights.detach().cpu() if isinstance(weights, torch.Tensor) else weights,
-                                                       dtype=np.float64)[f].mean(1)
-    # Φᵀ M diag(w) h for a per-face h: each face gives a third of its (weighted) area to its corners.
-    phi_face = (phi[f[:, 0]] + phi[f[:, 1]] + phi[f[:, 2]]) / 3.0  # [m, k]
-    left = phi_face * (0.5 * dbl * fw)[:, None]  # [m, k]
-    # Σ_m left[m,k] Σ_a rot_f[m,a,d] grad_phi[m,a,l], as one matrix product (~7× faster than a
-    # three-operand einsum on 10k faces).
-    inner = np.einsum("mad,mal->mdl", rot_f, grad_phi)  # [m, d, k]
-    ops = (left.T @ inner.reshape(m, -1)).reshape(left.shape[1], inner.shape[1], inner.shape[2]).transpose(1, 0, 2)
-    ops = np.ascontiguousarray(ops)
-    return torch.as_tensor(ops, dtype=evecs.dtype, device=evecs.device)
-
-
 def partial_wks(basis_part, basis_full, n_energies: int = 100, first: int = 40, step: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     """``(desc_part [n_y, d], desc_full [n_x, d])``: WKS of both shapes on the full shape's energy
     grid and normalisation (:func:`~torchfmap.descriptors.spectral_descriptors` with ``reference``),
@@ -266,7 +224,7 @@ def solve_partial_fmap(
       (:func:`slant_mask`) ``Σ_ij D_ij C_ij²``;
     - orientation: ``Σ_f ‖Q C O^x_f − O^y_f C‖²`` with ``orient_ops = (O_x [d, k_x, k_x], O_y [d, k_y, k_y])``,
       ``Q = Φ_yᵀ M_y diag(w) Φ_y`` and ``O_y`` weighted the same way
-      (:func:`weighted_orientation_operators`): commutativity measured in the part's interior;
+      (:func:`~torchfmap.fmap.orientation_operators` with the part's ``weights``): commutativity measured in the part's interior;
     - descriptor commutativity: the same with ``dcomm_ops = (X_f, Y_f)``, ``X_f = Φ_xᵀ M_x diag(g_f) Φ_x``
       and ``Y_f = Φ_yᵀ M_y diag(w f_f) Φ_y`` (:func:`~torchfmap.fmap.descriptor_commutativity_operators`
       of ``w ⊙ desc_part``).
@@ -613,7 +571,7 @@ def _match_partial_one(
             bases' scale). With the part's mesh, ``weights_part`` defaults to
             :func:`boundary_weights` (``boundary_radius``, units of the unit-area full shape); with
             both meshes and ``w_orient > 0``, the orientation operators of the features are built
-            (:func:`weighted_orientation_operators`, the part's weighted).
+            (:func:`~torchfmap.fmap.orientation_operators`, the part's with its ``weights``).
         weights_part: ``[n_y]`` data weights; default as above, else ones.
         orient_ops: ``(O_x [d, ≥k_init, ≥k_init], O_y [d, ≥rank, ≥rank])`` given instead of built.
         dcomm_ops: ``(X_f, Y_f)`` descriptor-commutativity operators (see :func:`solve_partial_fmap`)
@@ -641,8 +599,8 @@ def _match_partial_one(
     if weights_part is not None:
         weights_part = weights_part.to(device=dev, dtype=dt)
     if orient_ops is None and w_orient > 0 and faces_part is not None and faces_full is not None:
-        orient_ops = (weighted_orientation_operators(verts_full, faces_full, desc_full, Phx[:, :kx]),
-                      weighted_orientation_operators(verts_part, faces_part, desc_part, Phy[:, :ky], weights_part))
+        orient_ops = (orientation_operators(verts_full, faces_full, desc_full, Phx[:, :kx]),
+                      orientation_operators(verts_part, faces_part, desc_part, Phy[:, :ky], weights=weights_part))
     if dcomm_ops is None and w_dcomm > 0:
         wy = torch.ones_like(my) if weights_part is None else weights_part
         dcomm_ops = (descriptor_commutativity_operators(desc_full, Phx[:, :kx], mx),

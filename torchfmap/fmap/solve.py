@@ -321,13 +321,16 @@ def descriptor_commutativity_operators(descr: torch.Tensor, evecs: torch.Tensor,
 
 
 def orientation_operators(
-    verts: np.ndarray, faces: np.ndarray, descr: torch.Tensor, evecs: torch.Tensor, reverse: bool = False
+    verts: np.ndarray, faces: np.ndarray, descr: torch.Tensor, evecs: torch.Tensor, reverse: bool = False,
+    weights: np.ndarray | torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Orientation operators ``[d, k, k]`` (Ren et al. 2018): ``g ↦ ⟨n × ∇f, ∇g⟩`` in the basis.
 
     For a descriptor ``f`` the operator rotates its gradient by 90° in the tangent plane, which
     flips sign under orientation reversal; commuting with it keeps a map orientation-preserving.
-    ``reverse=True`` flips the normals (for matching to a mirrored shape).
+    ``reverse=True`` flips the normals (for matching to a mirrored shape). ``weights`` ``[n]``:
+    ``Φᵀ M diag(w) ⟨n × ∇f, ∇Φ⟩`` instead, each face weighted by the mean of its corners' weights
+    (a partial shape measures the term away from its cut, where descriptors are unreliable).
     """
     v = np.asarray(verts, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -343,6 +346,9 @@ def orientation_operators(
     rotated = np.stack([np.cross(normal, v[f[:, (c + 2) % 3]] - v[f[:, (c + 1) % 3]]) / dblarea[:, None] for c in range(3)], 1)
     G = [sp.csr_matrix((rotated[:, :, axis].ravel(), (rows, f.ravel())), shape=(m, n)) for axis in range(3)]
     face_area = 0.5 * dblarea
+    if weights is not None:
+        w = weights.detach().cpu().numpy() if isinstance(weights, torch.Tensor) else np.asarray(weights)
+        face_area = face_area * w.astype(np.float64)[f].mean(1)
     # Face-to-vertex averaging with barycentric weights (the adjoint of the lumped mass split).
     F2V = sp.csr_matrix((np.repeat(face_area / 3.0, 3), (f.ravel(), rows)), shape=(n, m))
     phi = evecs.detach().cpu().numpy().astype(np.float64)
