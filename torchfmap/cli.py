@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .defaults import (CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, PARTIAL_BASIS, REFINE_DEFAULTS,
-                       check_partial_options, classical_basis_size, resolve_options)
+                       SYMMETRY_K_FINAL, check_partial_options, classical_basis_size, resolve_options)
 
 __all__ = ["main", "read_map_file", "read_landmarks_file", "CLIError"]
 
@@ -688,7 +688,7 @@ def cmd_symmetry(args: argparse.Namespace) -> int:
         raise CLIError(f"{args.shape}: is a point cloud; intrinsic symmetry needs a triangle mesh (it reads "
                        "the orientation of the faces)")
     print(f"shape {args.shape}: {shape.n_original} vertices, {shape.shape.n_faces} faces")
-    with bases_in_background([shape], SYMMETRY_BASIS):
+    with bases_in_background([shape], SYMMETRY_K_FINAL):
         from .symmetry import symmetry_map
     res = symmetry_map(shape, compute_asymmetry=args.asymmetry is not None)  # indexed by the vertices as given
     _write_map(args.output, res.p2p)
@@ -705,9 +705,6 @@ def cmd_symmetry(args: argparse.Namespace) -> int:
         print(f"wrote {args.asymmetry}: asymmetry of each vertex (mean {100 * float(np.mean(res.asymmetry)):.2f} x100)")
     return 0
 
-
-#: The basis the symmetry command solves while torch loads (symmetry_map's default k_final).
-SYMMETRY_BASIS = 80
 
 _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_match, "eval": cmd_eval,
              "render": cmd_render, "symmetry": cmd_symmetry}

@@ -50,8 +50,10 @@ def classical_basis_size(opts: dict[str, Any]) -> int:
 
 
 #: The partial path (:func:`torchfmap.fmap.partial.match_partial`): the target side of the solved
-#: map, and the basis both shapes get (its WKS on the target's energy grid reads 200 eigenpairs).
+#: map, ZoomOut's final size, and the basis both shapes get (its WKS on the target's energy grid
+#: reads 200 eigenpairs).
 PARTIAL_K_INIT = 30
+PARTIAL_K_FINAL = 100
 PARTIAL_BASIS = 200
 #: The matcher's options that apply to partial matching (it has its own energy and weights).
 PARTIAL_OPTIONS = ("k_init", "k_final", "step", "refine", "zoomout_samples")
@@ -69,3 +71,8 @@ def check_partial_options(given: dict[str, Any], landmarks: bool = False) -> Non
                          "(refine='zoomout' or 'none'), not by ICP")
     if landmarks:
         raise ValueError("option landmarks does not apply to partial matching yet")
+
+
+#: ZoomOut's final size for the intrinsic symmetry (:func:`torchfmap.symmetry.symmetry_map`); the
+#: command line starts solving this basis while torch loads.
+SYMMETRY_K_FINAL = 80

@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_K_INIT, check_partial_options,
-                       classical_basis_size, resolve_options)
+from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_K_FINAL, PARTIAL_K_INIT,
+                       check_partial_options, classical_basis_size, resolve_options)
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input
 from .fmap.convert import adjoint_fmap_to_pointmap
@@ -189,7 +189,7 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     from .fmap.partial import match_partial, partial_wks
 
     zoom = o["refine"] == "zoomout"
-    k_final = (100 if o["k_final"] == "auto" else int(o["k_final"])) if zoom else k_init
+    k_final = (PARTIAL_K_FINAL if o["k_final"] == "auto" else int(o["k_final"])) if zoom else k_init
     if k_init < 1 or k_final < k_init:
         raise ValueError(f"partial matching needs 1 <= k_init <= k_final, got k_init={k_init}, k_final={k_final}")
     k_x = max(min(PARTIAL_BASIS, X.n_verts - 1), k_final)  # small meshes: the basis they allow

@@ -39,6 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from .defaults import SYMMETRY_K_FINAL
 from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
 from .fmap.solve import orientation_operators, solve_fmap
 from .prepared import PreparedShape, ensure_bases, prepare
@@ -119,7 +120,7 @@ def symmetry_map(
     shape: Any,
     *,
     k_init: int | Sequence[int] = (6, 10, 15),
-    k_final: int = 80,
+    k_final: int = SYMMETRY_K_FINAL,
     step: int = 5,
     descriptors: str = "wks",
     n_descr: int = 100,

@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..defaults import PARTIAL_K_FINAL, PARTIAL_K_INIT
 from ..timing import StageTimer
 from .convert import knn
 from .solve import (
@@ -551,7 +552,7 @@ def _match_partial_one(
     weights_part: torch.Tensor | None = None, boundary_radius: float = 0.1,
     orient_ops: tuple[torch.Tensor, torch.Tensor] | None = None,
     dcomm_ops: tuple[torch.Tensor, torch.Tensor] | None = None,
-    k_init: int = 30, k_final: int = 100, step: int = 5, n_alternations: int = 1,
+    k_init: int = PARTIAL_K_INIT, k_final: int = PARTIAL_K_FINAL, step: int = 5, n_alternations: int = 1,
     w_pull: float = 1.0, w_push: float = 1.0, w_lap: float = 0.1, w_slant: float = 0.1,
     w_orient: float = 1.0, w_dcomm: float = 1.0, w_smooth: float = 0.1, w_area: float = 1.0, refine: bool = True,
 ) -> PartialResult:
