@@ -42,11 +42,11 @@ import torch
 from .defaults import SYMMETRY_K_FINAL
 from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
 from .fmap.solve import orientation_operators, solve_fmap
+from .gradients import tangent_frames, vertex_normals
 from .prepared import PreparedShape, ensure_bases, prepare
 from .timing import StageTimer
 
-__all__ = ["SymmetryResult", "symmetry_map", "asymmetry", "FlipReport", "flip_check", "orientation_score",
-           "vertex_normals"]
+__all__ = ["SymmetryResult", "symmetry_map", "asymmetry", "FlipReport", "flip_check", "orientation_score"]
 
 
 @dataclass
@@ -266,25 +266,16 @@ def asymmetry(shape: Any, p2p: np.ndarray, *, n_samples: int = 32, geodesics: st
 
 
 # ----------------------------------------------------------------------------------- orientation
-def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``[n, 3]`` unit area-weighted vertex normals, turned outward when the mesh encloses a
-    negative signed volume (so that two closed meshes compare alike whatever their file's winding)."""
+def _outward_frames(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right-handed tangent frames ``(e1, e2)`` ``[n, 3]`` about the area-weighted vertex normals,
+    turned outward when the mesh encloses a negative signed volume (so that two closed meshes
+    compare alike whatever their file's winding)."""
     v, f = np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    if np.einsum("ij,ij->", v[f[:, 0]], fn) < 0:  # 6 × signed volume
-        fn = -fn
-    vn = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(vn, f[:, c], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
-
-
-def _frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Right-handed tangent frames ``(e1, e2)`` ``[n, 3]`` with ``e1 × e2 = normal``."""
-    helper = np.where(np.abs(normals[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    e1 = np.cross(normals, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    return e1, np.cross(normals, e1)
+    normals = vertex_normals(v, f)
+    if np.einsum("ij,ij->", v[f[:, 0]], np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])) < 0:  # 6 × volume
+        normals = -normals
+    frames = tangent_frames(v, f, normals)
+    return frames[:, 0], frames[:, 1]
 
 
 def _ring_pairs(n: int, faces: np.ndarray, rings: int) -> tuple[np.ndarray, np.ndarray]:
@@ -331,8 +322,8 @@ def orientation_score(p2p_s2t: np.ndarray, source: Any, target: Any, *, rings: i
         raise ValueError(f"p2p_s2t indexes vertices outside the target's 0..{to_t.shape[0] - 1}")
     p2p = to_t[p2p[from_s]]  # between the prepared (cleaned) meshes
     xs, xt = S.verts, T.verts
-    e1s, e2s = _frames(vertex_normals(xs, S.faces))
-    e1t, e2t = _frames(vertex_normals(xt, T.faces))
+    e1s, e2s = _outward_frames(xs, S.faces)
+    e1t, e2t = _outward_frames(xt, T.faces)
     rows, cols = _ring_pairs(S.n_verts, S.faces, rings)
     ds = xs[cols] - xs[rows]
     w = p2p[rows]
