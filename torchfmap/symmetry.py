@@ -218,15 +218,9 @@ def symmetry_map(
         warnings.warn(f"{X.label}: the symmetry map fixes {100 * fixed:.0f}% of the surface: it is close to the "
                       "identity (the shape may have no reflectional symmetry)", RuntimeWarning, stacklevel=2)
     invol = float(np.mean(np.linalg.norm(X.verts - X.verts[p2p[p2p]], axis=1) < 0.02))
-    to_core, from_core = _core_maps(X)
+    to_core, from_core = X.to_core, X.from_core
     return SymmetryResult(from_core[p2p[to_core]], C, distortion[to_core] if compute_asymmetry else None,
                           fixed, invol, k, tick.timings)
-
-
-def _core_maps(X: PreparedShape) -> tuple[np.ndarray, np.ndarray]:
-    """``(to_core [n_original], from_core [n_core])`` of a prepared shape (identities if it kept every vertex)."""
-    ident = np.arange(X.n_verts)
-    return getattr(X, "to_core", ident), getattr(X, "from_core", ident)
 
 
 def _asymmetry_core(X: PreparedShape, p2p: np.ndarray, n_samples: int, geo: Any) -> np.ndarray:
@@ -257,7 +251,7 @@ def asymmetry(shape: Any, p2p: np.ndarray, *, n_samples: int = 32, geodesics: st
     from .eval import GeodesicDistances
 
     X = _mesh(shape)
-    to_core, from_core = _core_maps(X)
+    to_core, from_core = X.to_core, X.from_core
     p2p = np.asarray(p2p, dtype=np.int64)
     if p2p.shape != (to_core.shape[0],):
         raise ValueError(f"p2p must have shape [{to_core.shape[0]}], got {list(p2p.shape)}")
@@ -315,7 +309,7 @@ def orientation_score(p2p_s2t: np.ndarray, source: Any, target: Any, *, rings: i
     """
     S, T = _mesh(source, "source"), _mesh(target, "target")
     p2p = np.asarray(p2p_s2t, dtype=np.int64)
-    (to_s, from_s), (to_t, _) = _core_maps(S), _core_maps(T)
+    to_s, from_s, to_t = S.to_core, S.from_core, T.to_core
     if p2p.shape != (to_s.shape[0],):
         raise ValueError(f"p2p_s2t must have shape [{to_s.shape[0]}] (one entry per source vertex), got {list(p2p.shape)}")
     if p2p.min() < 0 or p2p.max() >= to_t.shape[0]:
@@ -387,7 +381,7 @@ def flip_check(p2p_s2t: np.ndarray, source: Any, target: Any, target_symmetry: n
         symmetry_options.setdefault("compute_asymmetry", False)
         target_symmetry = symmetry_map(T, **symmetry_options).p2p
     sym = np.asarray(target_symmetry, dtype=np.int64)
-    n_t = _core_maps(T)[0].shape[0]
+    n_t = T.n_original
     if sym.shape != (n_t,):
         raise ValueError(f"target_symmetry must have shape [{n_t}], got {list(sym.shape)}")
     alt = sym[p2p]

@@ -55,6 +55,7 @@ import numpy as np
 import torch
 
 from ..defaults import PARTIAL_K_FINAL, PARTIAL_K_INIT
+from ..operators import face_areas
 from ..timing import StageTimer
 from .convert import knn
 from .solve import (
@@ -535,9 +536,7 @@ def candidate_score(p2p_yx, verts_part, faces_part, verts_full, faces_full, *, n
 
     p2p = _np(p2p_yx, np.int64)
     d = metric_distortion(p2p, verts_part, faces_part, verts_full, faces_full, n_samples=n_samples, solvers=solvers)
-    vx, fx = _np(verts_full), _np(faces_full, np.int64)
-    e1, e2 = vx[fx[:, 1]] - vx[fx[:, 0]], vx[fx[:, 2]] - vx[fx[:, 0]]
-    d /= math.sqrt(0.5 * float(np.linalg.norm(np.cross(e1, e2), axis=1).sum()))
+    d /= math.sqrt(float(face_areas(_np(verts_full), _np(faces_full, np.int64)).sum()))
     if prepared is None:
         prepared = _prepared_meshes(verts_part, faces_part, verts_full, faces_full)
     o = orientation_score(p2p, *prepared)
