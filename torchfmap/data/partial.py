@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from ..shape import Shape
+from ..shape import Shape, _edge_counts
 
 __all__ = ["PartialShape", "holes", "plane_cut", "submesh"]
 
@@ -44,9 +44,8 @@ class PartialShape:
 
 def _boundary_edges(faces: np.ndarray) -> np.ndarray:
     """``[b, 2]`` edges used by exactly one face."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, count = np.unique(e, axis=0, return_counts=True)
-    return uniq[count == 1]
+    edges, count = _edge_counts(faces)
+    return edges[count == 1]
 
 
 def _clean(faces: np.ndarray, n: int) -> np.ndarray:
