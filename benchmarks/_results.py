@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,3 +24,17 @@ def load_results(path: str | Path, key: Callable[[dict], Any]) -> dict[Any, dict
                 continue
             done[key(r)] = r
     return done
+
+
+#: The FAUST_r folder beside the checkout (``../shared/data/FAUST_r``), the benchmarks' default ``--data``.
+FAUST_R = Path(__file__).resolve().parents[2] / "shared" / "data" / "FAUST_r"
+
+
+def existing_data(path: str | Path) -> Path | None:
+    """``path`` as a :class:`~pathlib.Path`, or ``None`` after saying on stderr that it is missing
+    (the benchmark then exits with status 2)."""
+    data = Path(path)
+    if not data.exists():
+        print(f"no FAUST_r at {data}", file=sys.stderr)
+        return None
+    return data

@@ -29,14 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-from _results import load_results
+from _results import FAUST_R, existing_data, load_results
 
 import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
 from torchfmap.matching import match_shapes
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_pyfm(sa, sb, args, meshes=None):
@@ -61,7 +60,7 @@ def run_pyfm(sa, sb, args, meshes=None):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
+    ap.add_argument("--data", default=str(FAUST_R))
     ap.add_argument("--pairs", choices=["test", "faust_test", "both"], default="both")
     ap.add_argument("--limit", type=int, default=None, help="first N pairs of each set")
     ap.add_argument("--every", type=int, default=1, help="every N-th pair of each set (spread over all shapes)")
@@ -72,9 +71,8 @@ def main() -> int:
                     help="per-pair results (JSON lines); an existing file is resumed, so use a new name for a "
                         "run with other settings")
     args = ap.parse_args()
-    data = Path(args.data)
-    if not data.exists():
-        print(f"no FAUST_r at {data}", file=sys.stderr)
+    data = existing_data(args.data)
+    if data is None:
         return 2
     sets = {}
     if args.pairs in ("test", "both"):

@@ -35,14 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from _results import load_results
+from _results import FAUST_R, existing_data, load_results
 
 import torchfmap as tfm
 from torchfmap.data import read_pairs_file, read_vts
 from torchfmap.eval import GeodesicDistances, geodesic_error
 from torchfmap.sampling import farthest_point_sampling, geodesic_farthest_points
 
-ROOT = Path(__file__).resolve().parents[1]
 EXTRA = "tr_reg_081:tr_reg_093,tr_reg_088:tr_reg_095,tr_reg_089:tr_reg_090"
 
 
@@ -64,7 +63,7 @@ def run_pyfm(sa, sb, landmarks_ab: np.ndarray | None = None) -> np.ndarray:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
+    ap.add_argument("--data", default=str(FAUST_R))
     ap.add_argument("--scan", type=int, default=60, help="first N pairs of test_pairs.txt to search for flips")
     ap.add_argument("--threshold", type=float, default=8.0, help="classical error above which a pair counts as flipped")
     ap.add_argument("--extra", default=EXTRA, help="comma-separated SOURCE:TARGET pairs always included")
@@ -75,9 +74,8 @@ def main() -> int:
     ap.add_argument("--out", default=None, help="per-pair results (JSON lines, resumed; default "
                     "runs/bench/landmarks_geodesic.jsonl, or landmarks.jsonl with --euclidean)")
     args = ap.parse_args()
-    data = Path(args.data)
-    if not data.exists():
-        print(f"no FAUST_r at {data}", file=sys.stderr)
+    data = existing_data(args.data)
+    if data is None:
         return 2
     shapes, corr, geos = {}, {}, {}
 

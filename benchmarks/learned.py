@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from _results import load_results
+from _results import FAUST_R, existing_data, load_results
 
 import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_pairs_file, read_vts
@@ -39,14 +39,13 @@ from torchfmap.learned import load_model, zoomout_size
 from torchfmap.matching import match_with_model
 from torchfmap.matching import match_shapes
 
-ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("network", "network + ZoomOut", "classical", "network + ZoomOut, classical check")
 ROTATION = "network + ZoomOut, rotation search"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
+    ap.add_argument("--data", default=str(FAUST_R))
     ap.add_argument("--model", default="pretrained")
     ap.add_argument("--pairs", default=None, help="pairs file (default: all ordered pairs of 080-099)")
     ap.add_argument("--every", type=int, default=1, help="every N-th pair")
@@ -58,9 +57,8 @@ def main() -> int:
     ap.add_argument("--no-classical", action="store_true", help="only the network rows (no classical map, no check)")
     ap.add_argument("--out", default="runs/bench/learned.jsonl", help="per-pair results; an existing file is resumed")
     args = ap.parse_args()
-    data = Path(args.data)
-    if not data.exists():
-        print(f"no FAUST_r at {data}", file=sys.stderr)
+    data = existing_data(args.data)
+    if data is None:
         return 2
     pair_list = (read_pairs_file(args.pairs) if args.pairs else all_pairs(faust_split("test")))[:: args.every]
     names = sorted({n for p in pair_list for n in p})

@@ -29,13 +29,14 @@ from torchfmap.learned import load_model
 from torchfmap.matching import match_with_model
 from torchfmap.matching import match_shapes
 
-ROOT = Path(__file__).resolve().parents[1]
+from _results import FAUST_R, existing_data
+
 VARIANTS = ("original", "decimate", "decimate+subdivide")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
+    ap.add_argument("--data", default=str(FAUST_R))
     ap.add_argument("--model", default="pretrained")
     ap.add_argument("--every", type=int, default=9, help="use every N-th of the 380 ordered test pairs")
     ap.add_argument("--variants", default=",".join(VARIANTS))
@@ -43,9 +44,8 @@ def main() -> int:
     ap.add_argument("--k-final", type=int, default=None, help="ZoomOut target size (default: zoomout_size of the model's k)")
     ap.add_argument("--write", default=None, metavar="DIR", help="also write each remeshed set as DIR/VARIANT/{off,corres}")
     args = ap.parse_args()
-    data = Path(args.data)
-    if not data.exists():
-        print(f"no FAUST_r at {data}", file=sys.stderr)
+    data = existing_data(args.data)
+    if data is None:
         return 2
     names = faust_split("test")
     pair_list = all_pairs(names)[:: args.every]

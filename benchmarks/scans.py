@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from _results import load_results
+from _results import FAUST_R, existing_data, load_results
 
 import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_vts
@@ -58,7 +58,6 @@ from torchfmap.data.scans import marching_cubes_remesh, scan_like
 from torchfmap.eval import GeodesicDistances, geodesic_error
 from torchfmap.shape import Shape, ShapeWarning, _components, save_shape
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def pyfm_map(sa: Shape, sb: Shape) -> np.ndarray:
@@ -93,7 +92,7 @@ def largest_component(s: Shape) -> tuple[Shape, np.ndarray, np.ndarray]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
+    ap.add_argument("--data", default=str(FAUST_R))
     ap.add_argument("--tables", default="a,b,c,cli")
     ap.add_argument("--every", type=int, default=47)
     ap.add_argument("--limit", type=int, default=8)
@@ -104,9 +103,8 @@ def main() -> int:
     ap.add_argument("--work", default="runs/bench/scans_files", help="folder for the PLY / OFF files")
     ap.add_argument("--out", default="runs/bench/scans.jsonl", help="per-pair results (JSON lines, resumed)")
     args = ap.parse_args()
-    data = Path(args.data)
-    if not data.exists():
-        print(f"no FAUST_r at {data}", file=sys.stderr)
+    data = existing_data(args.data)
+    if data is None:
         return 2
     tables = set(args.tables.split(","))
     pair_list = all_pairs(faust_split("test"))[:: args.every][: args.limit]
