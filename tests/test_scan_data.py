@@ -30,7 +30,7 @@ def test_scan_like_keeps_originals_first_and_adds_pieces(n_pieces):
     assert np.array_equal(out.faces[: s.n_faces], s.faces)
     assert count_components(out) == 1 + n_pieces
     assert out.faces.max() < out.n_verts
-    assert _non_manifold_edges(out.faces)[0].shape[0] == 0
+    assert _non_manifold_edges(out.faces).shape[0] == 0
     if n_pieces:
         assert out.n_verts > s.n_verts
 
