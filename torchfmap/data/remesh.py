@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 
 from ..shape import Shape, ShapeError, validate_shape
 
-__all__ = ["decimate", "subdivide", "remesh", "transfer_correspondence", "ground_truth_offset", "REMESH_KINDS"]
+__all__ = ["decimate", "collapse", "subdivide", "remesh", "transfer_correspondence", "ground_truth_offset", "REMESH_KINDS"]
 
 #: Remeshing recipes understood by :func:`remesh`.
 REMESH_KINDS = ("decimate", "decimate+subdivide", "subdivide")
@@ -32,23 +32,31 @@ def decimate(shape: Shape, n_faces: int) -> Shape:
     """
     if shape.faces is None:
         raise ValueError(f"{shape._label()}: decimation needs a triangle mesh, not a point cloud")
-    try:
-        import fast_simplification
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("decimate() needs the fast_simplification package: pip install fast_simplification") from e
     if not 4 <= n_faces < shape.faces.shape[0]:
         raise ValueError(f"{shape._label()}: cannot decimate {shape.faces.shape[0]} faces to {n_faces}")
     # agg=2, a conservative collapse schedule: the default (7) left non-manifold edges on 16 of the
-    # 20 FAUST_r test shapes at 50 %, agg=2 on none. It can stop short of the target on smooth
-    # shapes, so it runs again on its own output (a few passes at most).
-    v, f = shape.verts.astype(np.float32), shape.faces.astype(np.int32)
+    # 20 FAUST_r test shapes at 50 %, agg=2 on none.
+    v, f = collapse(shape.verts, shape.faces, n_faces, agg=2)
+    out = Shape(v, f, name=f"{shape.name}_dec{len(f)}")
+    validate_shape(out)
+    return out
+
+
+def collapse(verts: np.ndarray, faces: np.ndarray, n_faces: int, agg: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """``(verts [n', 3] float64, faces [m', 3] int64)``: quadric edge collapses
+    (``fast_simplification``, aggressiveness ``agg``) to about ``n_faces`` faces, with no check of
+    the result. A schedule can stop short of the target on smooth shapes, so it runs again on its
+    own output (a few passes at most)."""
+    try:
+        import fast_simplification
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError("decimation needs the fast_simplification package: pip install fast_simplification") from e
+    v, f = verts.astype(np.float32), faces.astype(np.int32)
     for _ in range(6):
         if len(f) <= 1.01 * n_faces:
             break
-        v, f = fast_simplification.simplify(v, f, target_reduction=1.0 - n_faces / len(f), agg=2)
-    out = Shape(np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64), name=f"{shape.name}_dec{len(f)}")
-    validate_shape(out)
-    return out
+        v, f = fast_simplification.simplify(v, f, target_reduction=1.0 - n_faces / len(f), agg=agg)
+    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
 
 
 def subdivide(shape: Shape) -> Shape:

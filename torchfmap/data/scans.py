@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..shape import Shape, _components
+from .remesh import collapse
 
 __all__ = ["ScanLike", "scan_like", "scan_like_with_info", "marching_cubes_remesh", "floating_blob", "topology"]
 
@@ -220,19 +221,10 @@ def _decimate_manifold(shape: Shape, n_verts: int, euler: int | None = None) -> 
     returned."""
     from ..errors import ShapeError
 
-    try:
-        import fast_simplification
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("marching_cubes_remesh(n_verts=...) needs fast_simplification: pip install fast_simplification") from e
     n_faces = 2 * n_verts
     tried = []
     for agg in (2, 5, 3, 7, 1):
-        v, f = shape.verts.astype(np.float32), shape.faces.astype(np.int32)
-        for _ in range(6):
-            if len(f) <= 1.01 * n_faces:
-                break
-            v, f = fast_simplification.simplify(v, f, target_reduction=1.0 - n_faces / len(f), agg=agg)
-        v, f = np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
+        v, f = collapse(shape.verts, shape.faces, n_faces, agg)
         if len(f) > 1.05 * n_faces or len(f) == 0:
             tried.append(f"agg={agg}: {len(f)} faces")
             continue
