@@ -1,8 +1,9 @@
 """Two CPUs for one job: a forked child process beside this one, and one BLAS thread each.
 
 The eigensolver splits a spectrum in two slices and :mod:`torchfmap.prepared` solves two shapes at
-once this way. Nothing here imports torch at import time (torch_threads imports it when used), so a child can be forked before torch has loaded (the
-command line imports torch while the bases are being solved).
+once this way. Nothing here imports torch at import time (:func:`torch_threads` does when it
+runs), so a child can be forked before torch has loaded (the command line imports torch while the
+bases are being solved).
 """
 from __future__ import annotations
 
