@@ -29,7 +29,7 @@ import numpy as np
 from .defaults import (CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, PARTIAL_BASIS, REFINE_DEFAULTS,
                        SYMMETRY_K_FINAL, check_partial_options, classical_basis_size, resolve_options)
 
-__all__ = ["main", "read_map_file", "read_landmarks_file", "CLIError"]
+__all__ = ["main", "read_map_file", "read_landmarks_file", "read_values_file", "CLIError"]
 
 PROG = "torchfmap"
 MESH_SUFFIXES = (".off", ".ply", ".obj")
@@ -154,6 +154,44 @@ def read_landmarks_file(path: str | os.PathLike) -> np.ndarray:
     return np.asarray(rows, dtype=np.int64)
 
 
+def read_values_file(path: str | os.PathLike, n_rows: int, *, labels: bool = False, what: str = "values",
+                     columns: tuple[int, ...] | None = None) -> np.ndarray:
+    """Per-vertex values from a text file: one row per vertex, ``#`` comments and blank lines ignored.
+
+    Args:
+        path: the file; n_rows: vertices of the shape it belongs to (the file must have as many rows).
+        labels: one integer per row (``[n_rows]`` int64); otherwise real numbers, the same count on
+            every row (``[n_rows]`` for one column, else ``[n_rows, d]`` float64).
+        what: the kind of file, for messages; columns: the column counts allowed (e.g. ``(3, 4)`` for colours).
+
+    Raises:
+        CLIError: naming the file, the line and the problem (not a number, a ragged row, NaN, the
+            wrong number of rows).
+    """
+    p = Path(path)
+    rows: list[list[float]] = []
+    for lineno, line, tok in _fields(p, what):
+        try:
+            row = [int(t) for t in tok] if labels else [float(t) for t in tok]
+        except ValueError:
+            shown = line.strip() if len(line.strip()) <= 40 else line.strip()[:37] + "..."
+            kind = "an integer label" if labels else "numbers"
+            raise CLIError(f"{p}:{lineno}: expected {kind}, got {shown!r}") from None
+        if labels and len(row) != 1:
+            raise CLIError(f"{p}:{lineno}: expected one integer label per line, got {len(row)} fields")
+        if rows and len(row) != len(rows[0]):
+            raise CLIError(f"{p}:{lineno}: has {len(row)} columns but line 1 of the values has {len(rows[0])}")
+        if not labels and not all(np.isfinite(row)):
+            raise CLIError(f"{p}:{lineno}: not a finite number (NaN or infinity)")
+        rows.append(row)
+    if len(rows) != n_rows:
+        raise CLIError(f"{p}: has {len(rows)} rows but the source has {n_rows} vertices (one row per vertex)")
+    if columns is not None and len(rows[0]) not in columns:
+        raise CLIError(f"{p}: has {len(rows[0])} columns; {what} need {' or '.join(map(str, columns))}")
+    arr = np.asarray(rows, dtype=np.int64 if labels else np.float64)
+    return arr[:, 0] if arr.shape[1] == 1 and (labels or columns is None) else arr
+
+
 def _write_atomically(path: str | os.PathLike, write) -> None:
     """``write(file)`` into a temporary file beside ``path``, then rename it to ``path``: an
     interrupted run leaves the old file or none, never half a file."""
@@ -274,6 +312,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the functional map: a [k, k] float64 matrix taking spectral coefficients of a "
                         "function on TARGET to those of its pull-back on SOURCE (a_source = C a_target), in the "
                         "eigenbases of the unit-area, centred shapes")
+    _add_match_options(p)
+
+    p = sub.add_parser("transfer", help="carry labels, functions, colours or texture coordinates from SOURCE to TARGET",
+                       description="Carry per-vertex data of SOURCE to TARGET through a map: computed (the same "
+                                   "options as match) or given by --map. Writes one row per TARGET vertex, or, for "
+                                   "--colors and --uv with a mesh file as output, TARGET coloured or textured.")
+    p.add_argument("source", metavar="SOURCE")
+    p.add_argument("target", metavar="TARGET")
+    p.add_argument("-o", "--output", required=True, metavar="OUT",
+                   help="file to write: text (one row per TARGET vertex); with --colors a .ply/.obj/.off mesh "
+                        "is TARGET with vertex colours, with --uv an .obj is TARGET with texture coordinates")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--labels", metavar="L.txt", help="one integer label per SOURCE vertex (a segmentation)")
+    g.add_argument("--function", metavar="F.txt", help="real values per SOURCE vertex, one or several columns")
+    g.add_argument("--colors", nargs="?", const="", metavar="C.txt",
+                   help="RGB or RGBA per SOURCE vertex (0-1 floats or 0-255 integers); without a file, the "
+                        "vertex colours of the SOURCE mesh")
+    g.add_argument("--uv", metavar="UV.txt", help="texture coordinates (u v) per SOURCE vertex")
+    p.add_argument("--map", default=None, metavar="MAP.txt",
+                   help="a SOURCE -> TARGET map (as match writes it) instead of computing one")
+    p.add_argument("--via", default=None, choices=["pointmap", "fmap"],
+                   help="pointmap: each TARGET vertex takes the value of its SOURCE vertex (exact values; default, "
+                        "the more accurate on FAUST_r, benchmarks/transfer.py); fmap: through the functional "
+                        "map (labels as indicator functions, then arg-max; smooth)")
+    p.add_argument("--k", type=int, default=None, metavar="K",
+                   help="size of the functional map built from --map for --via fmap (default 100)")
+    p.add_argument("--partial", action="store_true", default=None,
+                   help="TARGET is a part of SOURCE (a cut, a scan with holes): the map is computed by the "
+                        "partial matcher, TARGET -> SOURCE")
+    p.add_argument("--landmarks", default=None, metavar="LM.txt",
+                   help="known correspondences, one 'i j' per line: SOURCE vertex i corresponds to TARGET vertex j")
     _add_match_options(p)
 
     p = sub.add_parser("symmetry", help="find the intrinsic mirror image of every vertex of a mesh",
@@ -677,6 +746,107 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _source_colors(path: str, n: int) -> np.ndarray:
+    """The per-vertex colours of a mesh file, ``[n, 4]`` uint8."""
+    import trimesh
+
+    geom = trimesh.load(path, process=False, maintain_order=True)
+    visual = getattr(geom, "visual", None)
+    if getattr(visual, "kind", None) != "vertex":
+        raise CLIError(f"{path}: has no vertex colours; give them with --colors C.txt")
+    colors = np.asarray(visual.vertex_colors)
+    if colors.shape[0] != n:
+        raise CLIError(f"{path}: has {colors.shape[0]} vertex colours for {n} vertices")
+    return colors
+
+
+def _write_obj_uv(fh, verts: np.ndarray, faces: np.ndarray | None, uv: np.ndarray) -> None:
+    fh.write(b"# written by torchfmap transfer: vertex i has texture coordinate i\n")
+    np.savetxt(fh, verts, fmt="v %.9g %.9g %.9g")
+    np.savetxt(fh, uv[:, :2], fmt="vt %.9g %.9g")
+    if faces is not None:
+        f = faces + 1
+        np.savetxt(fh, np.repeat(f, 2, axis=1), fmt="f %d/%d %d/%d %d/%d")
+
+
+def cmd_transfer(args: argparse.Namespace) -> int:
+    from .shape import load_shape
+
+    t0 = time.perf_counter()
+    if args.map is not None:
+        given = sorted({k for k, v in vars(args).items() if k in _MATCH_OPTIONS and v is not None}
+                       | ({"model"} if args.model else set()) | ({"landmarks"} if args.landmarks else set())
+                       | ({"partial"} if args.partial else set()))
+        if given:
+            raise CLIError(f"--{given[0].replace('_', '-')} applies to a computed map, not to --map (the map is read)")
+    else:
+        _match_kwargs(args)  # an option that does not apply fails here, before any work
+    if args.k is not None and (args.via != "fmap" or args.map is None):
+        raise CLIError("--k applies to --via fmap with --map (a computed map has its own size, --k-final)")
+    out = Path(args.output)
+    mesh_out = out.suffix.lower() in MESH_SUFFIXES
+    if mesh_out and args.colors is None and args.uv is None:
+        raise CLIError(f"{out}: a mesh file is written for --colors or --uv only; write labels and functions to a "
+                       "text file")
+    if args.uv is not None and mesh_out and out.suffix.lower() != ".obj":
+        raise CLIError(f"{out}: texture coordinates are written to an .obj mesh (or a text file)")
+    T, S = _prepared_pair(args.target, args.source, cache=not args.no_cache, partial=bool(args.partial))
+    n_s = S.n_original
+    kind = "labels" if args.labels else "function" if args.function else "colors" if args.colors is not None else "uv"
+    if args.labels:
+        values = read_values_file(args.labels, n_s, labels=True, what="labels")
+    elif args.function:
+        values = read_values_file(args.function, n_s, what="function")
+    elif args.colors is not None:
+        values = (_source_colors(args.source, n_s) if args.colors == ""
+                  else read_values_file(args.colors, n_s, what="colour", columns=(3, 4)))
+    else:
+        values = read_values_file(args.uv, n_s, what="texture coordinate", columns=(2,))
+    integer_colors = kind == "colors" and (values.dtype == np.uint8 or values.max() > 1.0)
+    print(f"{kind} of {args.source} ({n_s} vertices) -> {args.target} ({T.n_original} vertices)")
+    from .transfers import DEFAULT_VIA, transfer
+
+    via = args.via or DEFAULT_VIA
+    if args.map is not None:
+        p2p = read_map_file(args.map, n_s, T.n_original)
+        result, how = None, f"map {args.map}"
+    else:
+        # The match runs TARGET -> SOURCE: its point map and functional map are the ones a transfer reads.
+        extra = {} if args.landmarks is None else {"landmarks": read_landmarks_file(args.landmarks)[:, ::-1]}
+        run = _matcher(args, [T, S])
+        t_match = time.perf_counter()
+        result = run(T, S, **extra)
+        p2p, how = None, f"map computed ({result.method}, {_fmt_s(time.perf_counter() - t_match)})"
+    try:
+        moved = transfer(values, S, T, labels=kind == "labels", map_s2t=p2p, result=result, via=via, k=args.k,
+                         cache=not args.no_cache)
+    except ValueError as exc:
+        raise CLIError(_one_line(exc)) from None
+    if kind == "colors":
+        hi = 255.0 if integer_colors else 1.0
+        moved = np.clip(moved, 0.0, hi)
+        if integer_colors:
+            moved = np.rint(moved).astype(np.int64)
+    if mesh_out and kind == "colors":
+        import trimesh
+
+        shape = load_shape(args.target, validate=False)
+        rgba = moved if integer_colors else np.rint(255 * moved)
+        if rgba.shape[1] == 3:
+            rgba = np.concatenate([rgba, np.full((len(rgba), 1), 255)], axis=1)
+        mesh = trimesh.Trimesh(shape.verts, shape.faces, vertex_colors=rgba.astype(np.uint8), process=False)
+        _write_atomically(out, lambda fh: mesh.export(fh, file_type=out.suffix.lower()[1:]))
+    elif mesh_out:
+        shape = load_shape(args.target, validate=False)
+        _write_atomically(out, lambda fh: _write_obj_uv(fh, shape.verts, shape.faces, moved))
+    else:
+        fmt = "%d" if kind == "labels" or integer_colors else "%.8g"
+        _write_atomically(out, lambda fh: np.savetxt(fh, moved, fmt=fmt))
+    summary = f"{len(np.unique(moved))} distinct labels" if kind == "labels" else f"{moved.reshape(len(moved), -1).shape[1]} columns"
+    print(f"wrote {out}: {T.n_original} rows ({summary}) via {via}; {how}; {_fmt_s(time.perf_counter() - t0)}")
+    return 0
+
+
 def cmd_symmetry(args: argparse.Namespace) -> int:
     from .prepared import PreparedShape, bases_in_background
 
@@ -707,7 +877,7 @@ def cmd_symmetry(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_match, "eval": cmd_eval,
-             "render": cmd_render, "symmetry": cmd_symmetry}
+             "render": cmd_render, "symmetry": cmd_symmetry, "transfer": cmd_transfer}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
