@@ -5,12 +5,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from torchfmap import PreparedShape, Shape
 from torchfmap.cli import CLIError, main, read_values_file
+from torchfmap.fmap import pointmap_to_fmap
 from torchfmap.shape import save_shape
-from torchfmap.transfers import invert_pointmap, transfer
+from torchfmap.transfers import push_forward, transfer
 
 
 @pytest.fixture(scope="module")
@@ -32,24 +34,28 @@ def height_labels(shape: Shape, n: int = 4) -> np.ndarray:
     return 7 + 10 * np.minimum((n * (x - x.min()) / np.ptp(x)).astype(np.int64), n - 1)
 
 
-def test_invert_pointmap_of_a_permutation_is_its_inverse(pair):
-    _, tgt, inv = pair
-    back = invert_pointmap(inv, tgt.verts)
-    assert np.array_equal(inv[back], np.arange(tgt.n_verts))
-
-
-def test_invert_pointmap_fills_vertices_without_preimage():
+def test_push_forward_votes_by_weight_averages_and_fills_unreached_vertices():
     verts = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
-    p2p_s2t = np.array([0, 0, 3])  # target vertices 1 and 2 have no preimage
-    assert invert_pointmap(p2p_s2t, verts).tolist() == [0, 0, 2, 2]
+    p2p_s2t = np.array([0, 0, 0, 3])  # target vertices 1 and 2 have no preimage
+    w = np.array([5.0, 1, 1, 1])
+    assert push_forward(np.array([4, 9, 9, 2]), p2p_s2t, verts, weights=w, labels=True).tolist() == [4, 4, 2, 2]
+    assert push_forward(np.array([4, 9, 9, 2]), p2p_s2t, verts, labels=True).tolist() == [9, 9, 2, 2]
+    f = push_forward(np.array([[1.0], [2.0], [6.0], [-1.0]]), p2p_s2t, verts, weights=w)
+    assert np.allclose(f[:, 0], [13 / 7, 13 / 7, -1, -1])
     with pytest.raises(ValueError, match="indices must lie"):
-        invert_pointmap(np.array([0, 4]), verts)
+        push_forward(np.zeros(2), np.array([0, 4]), verts)
+
+
+def _inverse(inv: np.ndarray) -> np.ndarray:
+    perm = np.empty_like(inv)
+    perm[inv] = np.arange(len(inv))
+    return perm
 
 
 def test_transfer_through_a_given_permutation(pair):
     src, tgt, inv = pair
     S, T = PreparedShape(src), PreparedShape(tgt)
-    perm = invert_pointmap(inv, tgt.verts)
+    perm = _inverse(inv)
     labels = height_labels(src)
     out = transfer(labels, S, T, labels=True, map_s2t=inv, via="pointmap")
     assert out.dtype == labels.dtype and np.array_equal(out, labels[perm])
@@ -62,12 +68,24 @@ def test_transfer_through_a_given_permutation(pair):
     lm = transfer(labels, S, T, labels=True, map_s2t=inv, via="fmap", k=60)
     assert set(np.unique(lm)) == set(np.unique(labels))
     assert (lm == labels[perm]).mean() > 0.95
+    # A smaller block of the map blurs the boundaries more.
+    assert (transfer(labels, S, T, labels=True, map_s2t=inv, via="fmap", k=10) == labels[perm]).mean() < \
+        (lm == labels[perm]).mean()
+    # The same map given the other way, or as its functional map, carries the same values.
+    assert np.array_equal(transfer(labels, S, T, labels=True, map_t2s=perm), labels[perm])
+    ft = transfer(f, S, T, map_t2s=perm, via="fmap", k=60)
+    assert np.allclose(ft, fm, atol=1e-8)
+    bs, bt = S.basis(60, dtype=torch.float64), T.basis(60, dtype=torch.float64)
+    C_st = pointmap_to_fmap(torch.as_tensor(perm), bs.evecs, bt.evecs, bt.mass)
+    assert np.allclose(transfer(f, S, T, fmap_s2t=C_st, via="fmap"), ft, atol=1e-8)
+    with pytest.raises(ValueError, match="give one map, not map_s2t and map_t2s"):
+        transfer(f, S, T, map_s2t=inv, map_t2s=perm)
 
 
 def test_transfer_computes_the_map(pair):
     src, tgt, inv = pair
     S, T = PreparedShape(src), PreparedShape(tgt)
-    perm = invert_pointmap(inv, tgt.verts)
+    perm = _inverse(inv)
     labels = height_labels(src)
     for via in ("pointmap", "fmap"):
         out = transfer(labels, S, T, labels=True, via=via, k_init=10, k_final=30)
@@ -85,7 +103,7 @@ def test_transfer_refuses_bad_input(pair):
         transfer(bad, S, T, map_s2t=inv)
     with pytest.raises(ValueError, match="integer"):
         transfer(np.zeros(src.n_verts), S, T, labels=True, map_s2t=inv)
-    with pytest.raises(ValueError, match="option w_desc applies to a computed map"):
+    with pytest.raises(ValueError, match="option w_desc applies to a computed map, not to a given one"):
         transfer(np.zeros(src.n_verts), S, T, map_s2t=inv, w_desc=1.0)
     with pytest.raises(ValueError, match="unknown via"):
         transfer(np.zeros(src.n_verts), S, T, map_s2t=inv, via="nearest")
@@ -119,7 +137,7 @@ def pair_files(pair, tmp_path_factory):
     save_shape(tgt, d / "target.off")
     np.savetxt(d / "map.txt", inv, fmt="%d")
     np.savetxt(d / "labels.txt", height_labels(src), fmt="%d")
-    return d, invert_pointmap(inv, tgt.verts)
+    return d, _inverse(inv)
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:

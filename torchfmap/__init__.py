@@ -29,7 +29,7 @@ _EXPORTS = {
     "spectral_descriptors": "descriptors",
     "match": "matching", "MatchResult": "matching", "match_shapes": "matching", "match_with_model": "matching",
     "load_model": "learned",
-    "transfer": "transfers", "invert_pointmap": "transfers",
+    "transfer": "transfers", "push_forward": "transfers", "write_viewer": "viewer",
     "GeodesicDistances": "eval", "geodesic_error": "eval", "evaluate_pairs": "eval",
 }
 

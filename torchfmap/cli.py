@@ -345,6 +345,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="known correspondences, one 'i j' per line: SOURCE vertex i corresponds to TARGET vertex j")
     _add_match_options(p)
 
+    p = sub.add_parser("view", help="write an interactive HTML viewer of a correspondence",
+                       description="Write one self-contained HTML file (no network needed to open it): SOURCE and "
+                                   "TARGET side by side, TARGET coloured through the map, both rotatable and "
+                                   "zoomable; clicking a SOURCE vertex marks its image on TARGET.")
+    p.add_argument("source", metavar="SOURCE")
+    p.add_argument("target", metavar="TARGET")
+    p.add_argument("map", metavar="MAP.txt")
+    p.add_argument("-o", "--output", required=True, metavar="VIEW.html")
+    p.add_argument("--title", default=None)
+    p.add_argument("--up", default="y", choices=["x", "y", "z"], help="axis drawn upwards at first (default y)")
+
     p = sub.add_parser("symmetry", help="find the intrinsic mirror image of every vertex of a mesh",
                        description="Compute the intrinsic (left-right) symmetry of SHAPE through an "
                                    "orientation-reversing functional map of the shape to itself, refined by "
@@ -847,6 +858,23 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from .shape import load_shape
+    from .viewer import write_viewer
+
+    t0 = time.perf_counter()
+    for p in (args.source, args.target):
+        if not Path(p).exists():
+            raise CLIError(f"{p}: no such file")
+    source, target = load_shape(args.source, validate=False), load_shape(args.target, validate=False)
+    p2p = read_map_file(args.map, source.n_verts, target.n_verts)
+    title = args.title if args.title is not None else f"{source.name} -> {target.name}"
+    write_viewer(source, target, p2p, args.output, title=title, up=args.up)
+    size = Path(args.output).stat().st_size / 2**20
+    print(f"wrote {args.output} ({size:.1f} MiB, self-contained; {_fmt_s(time.perf_counter() - t0)})")
+    return 0
+
+
 def cmd_symmetry(args: argparse.Namespace) -> int:
     from .prepared import PreparedShape, bases_in_background
 
@@ -877,7 +905,8 @@ def cmd_symmetry(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_match, "eval": cmd_eval,
-             "render": cmd_render, "symmetry": cmd_symmetry, "transfer": cmd_transfer}
+             "render": cmd_render, "symmetry": cmd_symmetry, "transfer": cmd_transfer,
+             "view": cmd_view}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

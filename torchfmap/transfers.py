@@ -17,43 +17,70 @@ Two ways (``via``):
 The maps: a computed one is ``match(target, source)``, whose point map gives each target vertex
 its source vertex and whose functional map carries source coefficients to the target, the two
 things a transfer needs. A given source → target point map (what ``torchfmap match`` writes) is
-turned around by :func:`invert_pointmap`: each target vertex takes the source vertex whose image
-lies nearest to it.
+pushed forward (:func:`push_forward`): each target vertex takes the area-weighted vote (labels) or
+mean (values) of the source vertices sent to it. On FAUST_r the point map is as accurate as the
+functional map for labels, or slightly more (``benchmarks/transfer.py``), and keeps values exact:
+it is the default.
 """
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
-__all__ = ["transfer", "invert_pointmap", "TRANSFER_VIA", "DEFAULT_VIA"]
+__all__ = ["DEFAULT_VIA", "TRANSFER_VIA", "push_forward", "transfer"]
 
 TRANSFER_VIA = ("pointmap", "fmap")
 #: The default way, from ``benchmarks/transfer.py`` (see ``benchmarks/RESULTS.md``).
 DEFAULT_VIA = "pointmap"
 
 
-def invert_pointmap(p2p_s2t: np.ndarray, target_verts: np.ndarray) -> np.ndarray:
-    """A target → source point map from a source → target one.
+def push_forward(values: Any, p2p_s2t: Any, target_verts: np.ndarray, *, weights: Any = None,
+                 labels: bool = False) -> np.ndarray:
+    """Values of a source carried forward to a target through a source → target point map.
+
+    A target vertex reached by the map takes the weighted mean of the values of the source vertices
+    sent to it (with ``labels``, the label of largest total weight: the push-forward of the
+    indicator functions); a vertex nothing reaches takes the value of its nearest reached vertex
+    (Euclidean, on the target).
 
     Args:
+        values: ``[n_s]`` or ``[n_s, d]`` (integer labels with ``labels=True``).
         p2p_s2t: ``[n_s]`` int, the target vertex of each source vertex.
         target_verts: ``[n_t, 3]`` the target's vertex positions (any units).
+        weights: ``[n_s]`` non-negative weights of the source vertices (their areas; default ones).
 
     Returns:
-        ``[n_t]`` int64: for each target vertex, a source vertex mapped onto it, or, where none is,
-        the source vertex whose image is nearest (Euclidean, on the target).
+        ``[n_t]`` or ``[n_t, d]``: labels (same ids and dtype) or float64 values.
     """
     from scipy.spatial import cKDTree
 
-    p2p_s2t = np.asarray(p2p_s2t, dtype=np.int64)
+    vals = np.asarray(values)
+    p2p = np.asarray(p2p_s2t, dtype=np.int64).reshape(-1)
     target_verts = np.asarray(target_verts, dtype=np.float64)
-    if p2p_s2t.ndim != 1 or p2p_s2t.size == 0:
-        raise ValueError(f"point map must be a non-empty 1-D index array, got shape {list(p2p_s2t.shape)}")
-    if p2p_s2t.min() < 0 or p2p_s2t.max() >= target_verts.shape[0]:
-        raise ValueError(f"point map indices must lie in [0, {target_verts.shape[0]}) (the target's vertices), "
-                         f"got {int(p2p_s2t.min())}..{int(p2p_s2t.max())}")
-    return cKDTree(target_verts[p2p_s2t]).query(target_verts)[1].astype(np.int64)
+    n_t = target_verts.shape[0]
+    if p2p.size == 0 or p2p.shape[0] != vals.shape[0]:
+        raise ValueError(f"point map has {p2p.size} entries but there are {vals.shape[0]} source values")
+    if p2p.min() < 0 or p2p.max() >= n_t:
+        raise ValueError(f"point map indices must lie in [0, {n_t}) (the target's vertices), "
+                         f"got {int(p2p.min())}..{int(p2p.max())}")
+    w = np.ones(p2p.size) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if labels:
+        ids, inverse = np.unique(vals, return_inverse=True)
+        votes = sp.coo_matrix((w, (p2p, inverse.reshape(-1))), shape=(n_t, len(ids))).toarray()
+        mass = votes.sum(1)
+        out = ids[votes.argmax(1)]
+    else:
+        flat = vals.reshape(vals.shape[0], -1).astype(np.float64)
+        mass = np.bincount(p2p, weights=w, minlength=n_t)
+        sums = np.stack([np.bincount(p2p, weights=w * col, minlength=n_t) for col in flat.T], 1)
+        out = (sums / np.where(mass > 0, mass, 1.0)[:, None]).reshape((n_t,) + vals.shape[1:])
+    hit = mass > 0
+    if not hit.all():
+        hit_ids = np.flatnonzero(hit)
+        out[~hit] = out[hit_ids[cKDTree(target_verts[hit_ids]).query(target_verts[~hit])[1]]]
+    return out
 
 
 def _as_values(values: Any, n: int, labels: bool) -> np.ndarray:
@@ -87,9 +114,17 @@ def _through_fmap(values: np.ndarray, labels: bool, C_st, source, target) -> np.
     return out[target.to_core]
 
 
+def _source_weights(source) -> np.ndarray:
+    """``[n_original]`` vertex areas of the source for the push-forward vote: the lumped mass on its
+    core, a negligible weight for vertices off the core (they count only where nothing else lands)."""
+    w = np.full(source.n_original, 1e-12)
+    w[source.from_core] = source.operators()[1]
+    return w
+
+
 def transfer(values: Any, source: Any, target: Any, *, labels: bool = False, map_s2t: Any = None,
-             result: Any = None, via: str = DEFAULT_VIA, k: int | None = None, model: Any = None, cache: bool = True,
-             **match_options: Any) -> np.ndarray:
+             map_t2s: Any = None, fmap_s2t: Any = None, result: Any = None, via: str = DEFAULT_VIA,
+             k: int | None = None, model: Any = None, cache: bool = True, **match_options: Any) -> np.ndarray:
     """Carry per-vertex ``values`` of ``source`` to ``target``.
 
     Args:
@@ -97,19 +132,26 @@ def transfer(values: Any, source: Any, target: Any, *, labels: bool = False, map
             labels with ``labels=True``, else real values (functions, RGB(A) colours, UVs).
         source, target: shapes (path, :class:`~torchfmap.Shape` or
             :class:`~torchfmap.PreparedShape`; prepare them yourself to share bases between calls).
-        labels: treat ``values`` as segment labels (through the functional map: indicators and
-            arg-max; any integer ids, kept).
-        map_s2t: ``[n_s]`` a source → target point map (one target vertex per source vertex, as
-            ``torchfmap match`` writes); ``None`` computes ``match(target, source, model, ...)``.
-        result: instead, a :class:`~torchfmap.MatchResult` of ``match(target, source)`` already
-            computed (its point map gives each target vertex a source vertex, its functional map
-            carries source coefficients to the target).
+        labels: treat ``values`` as segment labels (any integer ids, kept).
         via: ``"pointmap"`` or ``"fmap"`` (see the module docstring).
-        k: size of the functional map with ``via="fmap"`` and a given ``map_s2t`` (default 100,
-            as ZoomOut's); with a computed map, the map's own size.
+
+    The map, at most one of (none: computed, ``match(target, source, model, **match_options)``):
+        map_s2t: ``[n_s]`` a source → target point map (one target vertex per source vertex, as
+            ``torchfmap match`` writes it): pushed forward (:func:`push_forward`, area-weighted), or
+            with ``via="fmap"`` turned into ``C_t→s`` whose transpose carries the values.
+        map_t2s: ``[n_t]`` a target → source point map: pulled back, ``values[map_t2s]``, or with
+            ``via="fmap"`` turned into ``C_s→t = Φ_t⁺ Π Φ_s``.
+        fmap_s2t: ``[k_t, k_s]`` a functional map of source coefficients to target coefficients in
+            the prepared (unit-area) bases, as ``match(target, source).fmap_t2s`` (``via="fmap"`` only).
+        result: a :class:`~torchfmap.MatchResult` of ``match(target, source)``: its point map
+            (``map_t2s``) and its functional map (``fmap_s2t``).
+
+    Other args:
+        k: use the leading ``k × k`` block of the functional map (default: all of it, and 100 for
+            one made from a point map).
         model, cache, match_options: passed to :func:`torchfmap.match` when the map is computed
             (``landmarks`` as ``(source vertex, target vertex)`` pairs; ``partial=True`` when the
-            TARGET is a part of the source). Refused with ``map_s2t``.
+            TARGET is a part of the source). Refused with a given map.
 
     Returns:
         ``[n_t]`` or ``[n_t, d]``: labels (same dtype and ids), or float values.
@@ -121,45 +163,58 @@ def transfer(values: Any, source: Any, target: Any, *, labels: bool = False, map
 
     if via not in TRANSFER_VIA:
         raise ValueError(f"unknown via {via!r} (expected one of {', '.join(TRANSFER_VIA)})")
-    if map_s2t is not None and result is not None:
-        raise ValueError("give map_s2t or result, not both")
-    if (map_s2t is not None or result is not None) and (model is not None or match_options):
-        given = sorted(match_options) + (["model"] if model is not None else [])
-        raise ValueError(f"option {given[0]} applies to a computed map, not to a given one")
-    if k is not None and (via != "fmap" or map_s2t is None):
-        raise ValueError("option k applies to via='fmap' with a given point map (a computed map has its own size)")
+    given = [name for name, m in (("map_s2t", map_s2t), ("map_t2s", map_t2s), ("fmap_s2t", fmap_s2t),
+                                  ("result", result)) if m is not None]
+    if len(given) > 1:
+        raise ValueError(f"give one map, not {' and '.join(given)}")
+    if given and (model is not None or match_options):
+        opts = sorted(match_options) + (["model"] if model is not None else [])
+        raise ValueError(f"option {opts[0]} applies to a computed map, not to a given one ({given[0]})")
+    if fmap_s2t is not None and via != "fmap":
+        raise ValueError("a functional map (fmap_s2t) carries values with via='fmap' only")
     partial = bool(match_options.get("partial"))
     source = prepare(source, cache=cache)
     # A part is prepared at its full shape's scale (as the partial matcher would), so that the map's
     # bases are the ones this function reads.
     target = prepare(target, cache=cache, **({"scale": source.scale} if partial else {}))
     values = _as_values(values, source.n_original, labels)
+    if not given:
+        lm = match_options.pop("landmarks", None)
+        from .matching import match
+
+        result = match(target, source, model, cache=cache, landmarks=None if lm is None else np.asarray(lm)[:, ::-1],
+                       **match_options)
     if result is not None:
         if np.shape(result.p2p_s2t) != (target.n_original,):
             raise ValueError(f"result has a point map of {np.size(result.p2p_s2t)} entries but the target has "
                              f"{target.n_original} vertices (expected a result of match(target, source))")
-        p2p_t2s, C_st = np.asarray(result.p2p_s2t), result.fmap_t2s
-    elif map_s2t is None:
-        lm = match_options.pop("landmarks", None)
-        if lm is not None:
-            lm = np.asarray(lm)[:, ::-1]  # the match runs target → source
-        from .matching import match
-
-        res = match(target, source, model, cache=cache, landmarks=lm, **match_options)
-        p2p_t2s, C_st = res.p2p_s2t, res.fmap_t2s
-    else:
-        p2p = np.asarray(map_s2t, dtype=np.int64)
-        if p2p.shape != (source.n_original,):
-            raise ValueError(f"point map has {p2p.size} entries but the source has {source.n_original} vertices")
-        p2p_t2s = invert_pointmap(p2p, target.original.verts)
-        C_st = None
+        map_t2s, fmap_s2t = result.p2p_s2t, result.fmap_t2s
+    for name, m, n, other in (("map_s2t", map_s2t, source.n_original, target.n_original),
+                              ("map_t2s", map_t2s, target.n_original, source.n_original)):
+        if m is not None:
+            m = np.asarray(m)
+            if m.shape != (n,) or not np.issubdtype(m.dtype, np.integer):
+                raise ValueError(f"{name} must hold {n} integer vertex indices, got shape {list(m.shape)}")
+            if m.min() < 0 or m.max() >= other:
+                raise ValueError(f"{name} indices must lie in [0, {other}), got {int(m.min())}..{int(m.max())}")
     if via == "pointmap":
-        return values[p2p_t2s]
-    if C_st is None:
+        if map_t2s is not None:
+            return values[np.asarray(map_t2s)]
+        return push_forward(values, map_s2t, target.original.verts, weights=_source_weights(source), labels=labels)
+    if fmap_s2t is not None:
+        C_st = torch.as_tensor(fmap_s2t).detach().cpu().to(torch.float64)
+    else:
         kk = min(100 if k is None else int(k), source.n_verts - 1, target.n_verts - 1)
-        if kk < 1:
-            raise ValueError(f"k={k} must be at least 1")
         bs, bt = source.basis(kk, dtype=torch.float64), target.basis(kk, dtype=torch.float64)
-        core_p2p = source.to_core[p2p_t2s[target.from_core]]
-        C_st = pointmap_to_fmap(torch.as_tensor(core_p2p), bs.evecs, bt.evecs, bt.mass)
+        if map_t2s is not None:
+            core = source.to_core[np.asarray(map_t2s)[target.from_core]]
+            C_st = pointmap_to_fmap(torch.as_tensor(core), bs.evecs, bt.evecs, bt.mass)
+        else:  # the transpose of the pull-back's map: the push-forward of functions for a near-isometry
+            core = target.to_core[np.asarray(map_s2t)[source.from_core]]
+            C_st = pointmap_to_fmap(torch.as_tensor(core), bt.evecs, bs.evecs, bs.mass).T
+    if k is not None:
+        if not 1 <= k <= min(C_st.shape):
+            raise ValueError(f"k must lie in [1, {min(C_st.shape)}] for a functional map of size "
+                             f"{list(C_st.shape)}, got {k}")
+        C_st = C_st[:k, :k]
     return _through_fmap(values, labels, C_st, source, target)

@@ -1,4 +1,4 @@
-"""Offscreen pictures (matplotlib's Agg canvas, no pyplot or display needed): correspondences, accuracy curves, functional maps.
+"""Offscreen pictures (matplotlib's Agg canvas, no pyplot or display needed): correspondences, segmentations, accuracy curves, functional maps.
 
 Meshes are drawn with a painter's algorithm: triangles are projected orthographically onto the
 image plane, sorted far to near and filled with flat, lightly shaded face colours in one
@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 
 from .shape import Shape
 
-__all__ = ["coordinate_colors", "transfer_colors", "render_correspondence", "plot_pck", "plot_matrix"]
+__all__ = ["coordinate_colors", "transfer_colors", "render_correspondence", "render_labels", "plot_pck", "plot_matrix"]
 
 _UP_AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -158,6 +158,36 @@ def render_correspondence(
         fig.suptitle(title, fontsize=11)
     fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.86 if title else 0.9, wspace=0.02)
     _save(fig, path, dpi)
+
+
+def render_labels(source: Shape, target: Shape, labels_source: np.ndarray, labels_target: np.ndarray,
+                  path: str | os.PathLike, title: str | None = None, *, up: str = "y", azimuth: float = 0.0) -> None:
+    """Source and target side by side, same camera and scale, coloured by segment label (tab20).
+
+    Args:
+        labels_source: ``[n_source]`` int; labels_target: ``[n_target]`` int (the same ids mean the
+            same colours); up, azimuth: the view, as :func:`render_correspondence`.
+    """
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab20"]
+    R = _view_rotation(up, azimuth)
+    fig = Figure(figsize=(8, 4.6), dpi=120)
+    axes = fig.subplots(1, 2)
+    cams = [s.verts @ R.T for s in (source, target)]
+    cams = [v - 0.5 * (v.min(0) + v.max(0)) for v in cams]
+    half = 0.52 * max(float(np.ptp(v[:, :2], 0).max()) for v in cams)  # one scale for both panels
+    for ax, s, v, lab, side in zip(axes, (source, target), cams, (labels_source, labels_target), ("source", "target")):
+        _draw_mesh(ax, v, s.faces, np.asarray(cmap(np.asarray(lab) % 20))[:, :3])
+        ax.set_xlim(-half, half)
+        ax.set_ylim(-half, half)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        ax.set_title(f"{side}: {s.name}", fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.88, wspace=0.02)
+    _save(fig, path, 120)
 
 
 def plot_pck(
