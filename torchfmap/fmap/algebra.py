@@ -45,12 +45,24 @@ def transfer_labels_p2p(labels_x: torch.Tensor, p2p_yx: torch.Tensor) -> torch.T
 
 
 def shape_difference_area(C_xy: torch.Tensor) -> torch.Tensor:
-    """Area-based shape difference ``V = Cᵀ C`` ``[k_x, k_x]`` (Rustamov et al. 2013); ``I`` for area-preserving maps."""
+    """Area-based shape difference ``V = Cᵀ C`` ``[k_x, k_x]`` (Rustamov et al. 2013); ``I`` for area-preserving maps.
+
+    ``C_xy`` ``[k_y, k_x]`` in bases orthonormal for each shape's mass (``pointmap_to_fmap`` with
+    ``mass_y``); a uniform scaling of Y by ``s`` gives ``s² I``. Take ``k_y ≈ 2 k_x``: a square
+    truncated map loses the energy of its last modes (``V``'s smallest eigenvalue 0.77 instead of 1.0
+    on a locally inflated sphere), which blurs differences between shapes
+    (:mod:`torchfmap.analysis.differences`).
+    """
     return C_xy.transpose(-1, -2) @ C_xy
 
 
 def shape_difference_conformal(C_xy: torch.Tensor, evals_x: torch.Tensor, evals_y: torch.Tensor) -> torch.Tensor:
-    """Conformal shape difference ``R = Λ_x⁺ Cᵀ Λ_y C`` ``[k_x, k_x]``; ``I`` on the non-constant modes of conformal maps."""
+    """Conformal shape difference ``R = Λ_x⁺ Cᵀ Λ_y C`` ``[k_x, k_x]``; ``I`` on the non-constant modes of conformal maps.
+
+    ``evals_x`` ``[≥ k_x]``, ``evals_y`` ``[≥ k_y]``: the bases' eigenvalues (``Λ⁺`` zeroes the constant
+    mode, so row 0 of ``R`` is 0); invariant under uniform scaling. ``k_y ≈ 2 k_x``, as for
+    :func:`shape_difference_area`.
+    """
     ky, kx = C_xy.shape[-2:]
     inv = torch.where(evals_x[..., :kx] > 1e-10 * evals_x[..., :kx].abs().max(), 1.0 / evals_x[..., :kx], torch.zeros_like(evals_x[..., :kx]))
     return inv[..., :, None] * (C_xy.transpose(-1, -2) @ (evals_y[..., :ky, None] * C_xy))
