@@ -26,8 +26,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .defaults import (CLASSICAL_DEFAULTS, MODEL_BASIS_GUESS, MODEL_DEFAULTS, PARTIAL_BASIS, REFINE_DEFAULTS,
-                       SYMMETRY_K_FINAL, check_partial_options, classical_basis_size, resolve_options)
+from .defaults import (CLASSICAL_DEFAULTS, MATCH_BASES, MODEL_BASIS_GUESS, MODEL_DEFAULTS, PARTIAL_BASIS,
+                       REFINE_DEFAULTS, SYMMETRY_K_FINAL, check_partial_options, classical_basis_size, resolve_options)
 
 __all__ = ["main", "read_map_file", "read_landmarks_file", "read_values_file", "CLIError"]
 
@@ -35,7 +35,7 @@ PROG = "torchfmap"
 MESH_SUFFIXES = (".off", ".ply", ".obj")
 # argparse destinations passed to torchfmap.match under the same names
 _MATCH_OPTIONS = ("k_init", "k_final", "step", "descriptors", "refine", "w_desc", "w_lap", "w_dcomm", "w_orient",
-                  "mask", "finetune_steps", "rotations", "with_classical")
+                  "mask", "basis", "finetune_steps", "rotations", "with_classical")
 
 
 class CLIError(ValueError):
@@ -228,6 +228,9 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--w-dcomm", type=float, metavar="W", help=f"descriptor commutativity weight (default {c['w_dcomm']:g})")
     g.add_argument("--w-orient", type=float, metavar="W", help=f"orientation preservation weight (default {c['w_orient']:g})")
     g.add_argument("--mask", choices=["difference", "resolvent"], help=f"Laplacian commutativity mask (default {c['mask']})")
+    g.add_argument("--basis", choices=list(MATCH_BASES),
+                   help="basis the map is solved and refined in: laplacian (default), cmh (coordinate manifold "
+                        "harmonics: the eigenbasis plus the coordinates), cmm (compressed manifold modes; slow)")
     g = p.add_argument_group("learned model")
     g.add_argument("--model", default=None, metavar="NAME_OR_PATH",
                    help="use a learned model instead of the classical pipeline: 'pretrained' (shipped, WKS input), "
@@ -355,6 +358,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="VIEW.html")
     p.add_argument("--title", default=None)
     p.add_argument("--up", default="y", choices=["x", "y", "z"], help="axis drawn upwards at first (default y)")
+
+    p = sub.add_parser("align", help="move SOURCE rigidly onto TARGET (ICP, no correspondences needed)",
+                       description="Rigid alignment of SOURCE onto TARGET by ICP (point-to-plane, nearest points on "
+                                   "TARGET's surface), started from 24 rotations and keeping the best, optionally "
+                                   "trimmed for partial overlap and with a uniform scale. Writes SOURCE moved "
+                                   "(same vertices and faces, in TARGET's frame).")
+    p.add_argument("source", metavar="SOURCE")
+    p.add_argument("target", metavar="TARGET")
+    p.add_argument("-o", "--output", required=True, metavar="ALIGNED.off")
+    p.add_argument("--starts", type=int, default=24, metavar="N",
+                   help="initial rotations tried (default 24, the rotations of a cube; 1: local ICP from the pose given)")
+    p.add_argument("--trim", type=float, default=None, metavar="FRACTION",
+                   help="drop this fraction of the worst pairs at each iteration (for partial overlap, e.g. 0.3)")
+    p.add_argument("--scale", action="store_true", help="also fit a uniform scale")
+    p.add_argument("--max-iter", type=int, default=100, metavar="N", help="ICP iterations (default 100)")
 
     p = sub.add_parser("symmetry", help="find the intrinsic mirror image of every vertex of a mesh",
                        description="Compute the intrinsic (left-right) symmetry of SHAPE through an "
@@ -875,6 +893,32 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_align(args: argparse.Namespace) -> int:
+    from .align import align_shape, rotation_angle
+    from .shape import load_shape, save_shape
+
+    t0 = time.perf_counter()
+    for p in (args.source, args.target):
+        if not Path(p).exists():
+            raise CLIError(f"{p}: no such file")
+    if args.starts < 1 or args.max_iter < 1:
+        raise CLIError(f"--starts and --max-iter must be at least 1, got {args.starts} and {args.max_iter}")
+    if args.trim is not None and not 0 <= args.trim < 1:
+        raise CLIError(f"--trim must lie in [0, 1), got {args.trim}")
+    if Path(args.output).suffix.lower() not in MESH_SUFFIXES + (".xyz",):
+        raise CLIError(f"{args.output}: write the aligned shape as .off, .ply, .obj or .xyz")
+    source, target = load_shape(args.source, validate=False), load_shape(args.target, validate=False)
+    moved, res = align_shape(source, target, n_starts=args.starts, trim=args.trim, scale=args.scale,
+                             max_iter=args.max_iter)
+    save_shape(moved, args.output)
+    size = float(np.sqrt(np.ptp(target.verts, 0) @ np.ptp(target.verts, 0)))
+    print(f"rotation {np.degrees(rotation_angle(res.R)):.2f} deg, translation {np.linalg.norm(res.t):.4g}, "
+          f"scale {res.s:.4g}; RMS to target {res.rms:.4g} ({100 * res.rms / size:.3f} % of its diagonal), "
+          f"{res.iterations} iterations{'' if res.converged else ' (not converged)'}")
+    print(f"wrote {args.output} ({source.n_verts} vertices, {_fmt_s(time.perf_counter() - t0)})")
+    return 0
+
+
 def cmd_symmetry(args: argparse.Namespace) -> int:
     from .prepared import PreparedShape, bases_in_background
 
@@ -906,7 +950,7 @@ def cmd_symmetry(args: argparse.Namespace) -> int:
 
 _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_match, "eval": cmd_eval,
              "render": cmd_render, "symmetry": cmd_symmetry, "transfer": cmd_transfer,
-             "view": cmd_view}
+             "view": cmd_view, "align": cmd_align}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

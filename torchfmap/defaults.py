@@ -6,7 +6,10 @@ from typing import Any
 
 #: Options of the classical path and their defaults (WKS, k = 20 with orientation, ZoomOut to 100).
 CLASSICAL_DEFAULTS = dict(descriptors="wks", n_descr=100, descr_step=5, k_init=20, w_desc=1.0, w_lap=1e-2,
-                          w_dcomm=1e-1, w_orient=1.0, mask="resolvent")
+                          w_dcomm=1e-1, w_orient=1.0, mask="resolvent", basis="laplacian")
+#: Bases the classical path can solve and refine in (:mod:`torchfmap.bases`; the Hamiltonian and the
+#: localized harmonics need a region on each shape, so they are reached from Python only).
+MATCH_BASES = ("laplacian", "cmh", "cmm")
 #: Options of the learned path and their defaults (``k``: the model's; ``up_axis``: the model's).
 MODEL_DEFAULTS = dict(k=None, finetune_steps=0, finetune_lr=None, rotations=1, up_axis=None, with_classical=False)
 #: ZoomOut's defaults on each path (``"auto"``: from the model's size, :func:`torchfmap.learned.zoomout_size`).
@@ -29,6 +32,8 @@ def resolve_options(with_model: bool, given: dict[str, Any]) -> dict[str, Any]:
     opts = {**(MODEL_DEFAULTS if with_model else CLASSICAL_DEFAULTS), **REFINE_DEFAULTS[path],
             "refine": "zoomout", "zoomout_samples": 1500, "icp_iters": None}
     opts.update({k: v for k, v in given.items() if v is not None and k not in wrong})
+    if not with_model and opts["basis"] not in MATCH_BASES:
+        raise ValueError(f"unknown basis {opts['basis']!r} for matching (expected one of {', '.join(MATCH_BASES)})")
     if opts["refine"] not in ("zoomout", "icp", "none"):
         raise ValueError(f"unknown refinement {opts['refine']!r} (expected 'zoomout', 'icp' or 'none')")
     if opts["refine"] != "icp" and given.get("icp_iters") is not None:

@@ -82,7 +82,7 @@ class MatchResult:
 def match(source: Any, target: Any, model: Any = None, *, descriptors: str | None = None, n_descr: int | None = None,
           descr_step: int | None = None, k_init: int | None = None, w_desc: float | None = None,
           w_lap: float | None = None, w_dcomm: float | None = None, w_orient: float | None = None,
-          mask: str | None = None, k: int | None = None, finetune_steps: int | None = None,
+          mask: str | None = None, basis: str | None = None, k: int | None = None, finetune_steps: int | None = None,
           finetune_lr: float | None = None, rotations: int | None = None, up_axis: int | str | None = None,
           with_classical: bool | None = None, refine: str | None = None, k_final: int | str | None = None,
           step: int | None = None, zoomout_samples: int | None = 1500, icp_iters: int | None = None,
@@ -100,7 +100,9 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     n_descr, descr_step (energies and the stride kept), k_init (size of the solved map), w_desc,
     w_lap, w_dcomm, w_orient (weights of descriptor preservation, Laplacian commutativity with
     ``mask`` ``"resolvent"``/``"difference"``, descriptor commutativity, orientation preservation,
-    Ren et al. 2018), defaults in :data:`CLASSICAL_DEFAULTS`.
+    Ren et al. 2018), basis (the basis the map is solved and refined in: ``"laplacian"``, or
+    ``"cmh"`` / ``"cmm"`` of :mod:`torchfmap.bases`; descriptors stay Laplacian WKS/HKS),
+    defaults in :data:`CLASSICAL_DEFAULTS`.
 
     Model options (refused without one): k (map size, default the model's), finetune_steps,
     finetune_lr (per-pair Adam steps of the unsupervised loss, on a copy; lr default 1e-3),
@@ -139,7 +141,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         :class:`MatchResult`.
     """
     given = dict(descriptors=descriptors, n_descr=n_descr, descr_step=descr_step, k_init=k_init, w_desc=w_desc,
-                 w_lap=w_lap, w_dcomm=w_dcomm, w_orient=w_orient, mask=mask, k=k, finetune_steps=finetune_steps,
+                 w_lap=w_lap, w_dcomm=w_dcomm, w_orient=w_orient, mask=mask, basis=basis, k=k, finetune_steps=finetune_steps,
                  finetune_lr=finetune_lr, rotations=rotations, up_axis=up_axis, with_classical=with_classical,
                  refine=refine, k_final=k_final, step=step, zoomout_samples=zoomout_samples, icp_iters=icp_iters)
     if partial:
@@ -272,21 +274,37 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
     k_init, k_basis = _classical_sizes(o)
     _check_sizes(k_basis, "k_final" if k_basis > k_init else "k_init", X, Y)
     ensure_bases([X, Y], k_basis)
+    laplacian = o["basis"] == "laplacian"
+    if laplacian:
+        bx, by = X.basis(k_basis), Y.basis(k_basis)
+    else:  # one basis of the final size, truncated for the solve: ZoomOut grows through nested bases
+        from .bases import basis as other_basis
+
+        bx, by = other_basis(X, o["basis"], k_basis), other_basis(Y, o["basis"], k_basis)
     tick("bases")
-    bx0, by0 = X.basis(k_init), Y.basis(k_init)
+    bx0, by0 = bx.truncate(k_init), by.truncate(k_init)
     spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), k_basis)
     dx, dy = X.descriptors(*spec), Y.descriptors(*spec)
+    dcomm = orient = None
+    with_orient = o["w_orient"] > 0 and X.faces is not None and Y.faces is not None  # point clouds: no orientation
+    if laplacian:  # the prepared shapes keep these operators between matches
+        if o["w_dcomm"] > 0:
+            dcomm = (X.commutativity_operators(*spec, k_init), Y.commutativity_operators(*spec, k_init))
+        if with_orient:
+            orient = (X.orientation_operators(*spec, k_init), Y.orientation_operators(*spec, k_init))
+    else:
+        from .fmap.solve import descriptor_commutativity_operators, orientation_operators
+
+        if o["w_dcomm"] > 0:
+            dcomm = tuple(descriptor_commutativity_operators(d, b.evecs, b.mass) for d, b in ((dx, bx0), (dy, by0)))
+        if with_orient:
+            orient = tuple(orientation_operators(s.verts, s.faces, d, b.evecs) for s, d, b in ((X, dx, bx0), (Y, dy, by0)))
     points = None
     if lm is not None:
         dx = torch.cat([dx, _landmark_descriptors(X, lm[1], k_basis)], 1)
         dy = torch.cat([dy, _landmark_descriptors(Y, lm[0], k_basis)], 1)
         points = (bx0.evecs[torch.as_tensor(lm[1])], by0.evecs[torch.as_tensor(lm[0])])
     ax, ay = bx0.project(dx), by0.project(dy)
-    dcomm = orient = None
-    if o["w_dcomm"] > 0:
-        dcomm = (X.commutativity_operators(*spec, k_init), Y.commutativity_operators(*spec, k_init))
-    if o["w_orient"] > 0 and X.faces is not None and Y.faces is not None:  # point clouds: no orientation term
-        orient = (X.orientation_operators(*spec, k_init), Y.orientation_operators(*spec, k_init))
     tick("descriptors")
     C = solve_fmap(ax, ay, bx0.evals, by0.evals, w_desc=o["w_desc"], w_lap=o["w_lap"], mask=o["mask"],
                    w_dcomm=o["w_dcomm"], dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient,
@@ -294,7 +312,6 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
     tick("solve")
     held = None if lm is None else (torch.as_tensor(lm[1]), torch.as_tensor(lm[0]))
     if o["refine"] == "zoomout":
-        bx, by = X.basis(k_basis), Y.basis(k_basis)
         C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_basis, int(o["step"]),
                          samples=_sample_sets(X, Y, o["zoomout_samples"]), landmarks=held, return_p2p=True)
     elif o["refine"] == "icp":

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from ..align import kabsch, kabsch_rotation
+
 if TYPE_CHECKING:
     from ..shape import Shape
 
@@ -84,17 +86,9 @@ def _size(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 def _rotations(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rotations ``R`` ``[..., 3, 3]`` (det +1) minimising ``Σ_j w_j |R x_j − y_j|²`` for centred
-    ``x``, ``y`` ``[..., n, 3]``, and the trace of the optimal ``Rᵀ``-weighted correlation (for the scale)."""
-    cov = y.transpose(-1, -2) @ (w[:, None] * x)  # [..., 3, 3] = Σ w y xᵀ
-    U, S, Vh = torch.linalg.svd(cov)
-    # Kabsch: flipping the axis of the smallest singular value keeps det R = +1 when the best
-    # orthogonal fit would be a reflection.
-    d = torch.linalg.det(U @ Vh).sign()
-    d = torch.where(d == 0, torch.ones_like(d), d)
-    D = torch.ones(S.shape, dtype=S.dtype, device=S.device)
-    D[..., -1] = d
-    R = (U * D[..., None, :]) @ Vh
-    return R, (S * D).sum(-1)
+    ``x``, ``y`` ``[..., n, 3]``, and the maximised correlation ``Σ_j w_j y_jᵀ R x_j`` (for the scale):
+    :func:`torchfmap.align.kabsch_rotation`, the package's one Kabsch step."""
+    return kabsch_rotation(x, y, w)
 
 
 def procrustes(
@@ -103,7 +97,8 @@ def procrustes(
     """The similarity (or rigid motion) that best carries ``source`` onto ``target`` in weighted least squares.
 
     Minimises ``Σ_j w_j |s R x_j + t − y_j|²`` over rotations ``R`` (det +1, never a reflection),
-    ``s > 0`` (``1`` when ``scale=False``) and ``t``.
+    ``s > 0`` (``1`` when ``scale=False``) and ``t``: :func:`torchfmap.align.kabsch`, returned in
+    this module's order.
 
     Args:
         source, target: ``[n, 3]`` points in correspondence (row ``j`` of each is the same point).
@@ -121,13 +116,9 @@ def procrustes(
     if x.shape != y.shape:
         raise ValueError(f"source and target must have the same shape, got {list(x.shape)} and {list(y.shape)}")
     w = _weights(weights, x.shape[0], x)
-    cx, cy = (w[:, None] * x).sum(0), (w[:, None] * y).sum(0)
-    R, tr = _rotations(x - cx, y - cy, w)
-    if scale:
-        s = tr / _size(x - cx, w).square().clamp_min(torch.finfo(x.dtype).tiny)
-    else:
+    R, t, s = kabsch(x, y, scale=True, weights=w) if scale else (*kabsch(x, y, weights=w), None)
+    if s is None:
         s = torch.ones((), dtype=x.dtype, device=x.device)
-    t = cy - s * (R @ cx)
     return _back(R, was_np), _back(s, was_np), _back(t, was_np)
 
 
