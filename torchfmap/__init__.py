@@ -30,6 +30,7 @@ _EXPORTS = {
     "match": "matching", "MatchResult": "matching", "match_shapes": "matching", "match_with_model": "matching",
     "load_model": "learned",
     "transfer": "transfers", "push_forward": "transfers", "write_viewer": "viewer",
+    "match_collection": "collection", "CollectionResult": "collection",
     "GeodesicDistances": "eval", "geodesic_error": "eval", "evaluate_pairs": "eval",
 }
 

@@ -1,4 +1,5 @@
-"""The ``torchfmap`` command line: precompute bases, manage the cache, match, evaluate, render.
+"""The ``torchfmap`` command line: precompute bases, manage the cache, match (one pair, a list, a
+collection), evaluate, transfer data, align, render and view maps, find symmetries.
 
 A thin adapter over the library: it reads arguments and files, calls :func:`torchfmap.match`,
 :func:`torchfmap.eval.evaluate_dataset` and :mod:`torchfmap.prepared`, and writes files. Every
@@ -26,8 +27,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .defaults import (CLASSICAL_DEFAULTS, MATCH_BASES, MODEL_BASIS_GUESS, MODEL_DEFAULTS, PARTIAL_BASIS,
-                       REFINE_DEFAULTS, SYMMETRY_K_FINAL, check_partial_options, classical_basis_size, resolve_options)
+from .defaults import (CLASSICAL_DEFAULTS, CZO_DEFAULTS, MATCH_BASES, MODEL_BASIS_GUESS, MODEL_DEFAULTS,
+                       PARTIAL_BASIS, REFINE_DEFAULTS, SYMMETRY_K_FINAL, check_partial_options, classical_basis_size,
+                       resolve_options)
 
 __all__ = ["main", "read_map_file", "read_landmarks_file", "read_values_file", "CLIError"]
 
@@ -373,6 +375,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop this fraction of the worst pairs at each iteration (for partial overlap, e.g. 0.3)")
     p.add_argument("--scale", action="store_true", help="also fit a uniform scale")
     p.add_argument("--max-iter", type=int, default=100, metavar="N", help="ICP iterations (default 100)")
+
+    p = sub.add_parser("match-collection", help="maps between every ordered pair of a folder of shapes, made consistent",
+                       description="Match every ordered pair of the meshes in DIR (off/ply/obj, not recursive), each "
+                                   "shape prepared once, then make the maps cycle-consistent by Consistent ZoomOut "
+                                   "(Huang et al. 2020) on their functional map network. Writes "
+                                   "OUT_DIR/<a>__<b>.txt for every ordered pair: line i is the vertex of b that "
+                                   "vertex i of a maps to.")
+    p.add_argument("folder", metavar="DIR")
+    p.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+    p.add_argument("--pairwise-only", action="store_true",
+                   help="write the pairwise maps, without the synchronisation")
+    _add_match_options(p)
 
     p = sub.add_parser("symmetry", help="find the intrinsic mirror image of every vertex of a mesh",
                        description="Compute the intrinsic (left-right) symmetry of SHAPE through an "
@@ -919,6 +933,52 @@ def cmd_align(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_match_collection(args: argparse.Namespace) -> int:
+    from .prepared import PreparedShape
+
+    folder, out_dir = Path(args.folder), Path(args.output)
+    if not folder.is_dir():
+        raise CLIError(f"{folder}: no such folder")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CLIError(f"{out_dir}: exists and is not a folder (-o names the output folder)")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if len(files) < 2:
+        raise CLIError(f"{folder}: needs at least 2 meshes (.off, .ply, .obj), found {len(files)}")
+    stems = [p.stem for p in files]
+    if len(set(stems)) != len(stems):
+        dup = next(s for s in stems if stems.count(s) > 1)
+        raise CLIError(f"{folder}: two meshes are named {dup!r} (maps are named <a>__<b>.txt by file stem)")
+    _match_kwargs(args)  # an option that does not apply fails here, before any work
+    t0 = time.perf_counter()
+    prepared = [PreparedShape.load(p, cache=not args.no_cache) for p in files]
+    n = len(prepared)
+    print(f"{n} shapes in {folder}: {n * (n - 1)} ordered pairs -> {out_dir}/"
+          + (" (pairwise maps only)" if args.pairwise_only else " (made consistent by Consistent ZoomOut)"))
+    from .prepared import bases_in_background
+
+    k = _basis_size(args) if args.pairwise_only else max(_basis_size(args), int(CZO_DEFAULTS["k_final"]))
+    with bases_in_background(prepared, k):
+        from .collection import match_collection
+        from .learned import load_model
+
+        model = None if args.model is None else load_model(args.model)
+    try:
+        res = match_collection(prepared, model=model, consistent=not args.pairwise_only, cache=not args.no_cache,
+                               **_match_kwargs(args))
+    except ValueError as exc:
+        raise CLIError(_as_flags(_one_line(exc))) from None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for (a, b), p2p in res.maps.items():
+        _write_map(out_dir / f"{a}__{b}.txt", p2p)
+    for name, sec in res.timings.items():
+        print(f"  {name:<12s} {_fmt_s(sec):>10s}")
+    cyc = res.cycle_error
+    print(f"cycle-consistency error of the functional maps: {cyc['before']:.3g} pairwise"
+          + (f" -> {cyc['after']:.2g} consistent" if "after" in cyc else ""))
+    print(f"wrote {len(res.maps)} maps to {out_dir}/ in {_fmt_s(time.perf_counter() - t0)}")
+    return 0
+
+
 def cmd_symmetry(args: argparse.Namespace) -> int:
     from .prepared import PreparedShape, bases_in_background
 
@@ -950,7 +1010,8 @@ def cmd_symmetry(args: argparse.Namespace) -> int:
 
 _COMMANDS = {"precompute": cmd_precompute, "cache": cmd_cache, "match": cmd_match, "eval": cmd_eval,
              "render": cmd_render, "symmetry": cmd_symmetry, "transfer": cmd_transfer,
-             "view": cmd_view, "align": cmd_align}
+             "view": cmd_view, "align": cmd_align,
+             "match-collection": cmd_match_collection}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

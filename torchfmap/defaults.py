@@ -81,3 +81,12 @@ def check_partial_options(given: dict[str, Any], landmarks: bool = False) -> Non
 #: ZoomOut's final size for the intrinsic symmetry (:func:`torchfmap.symmetry.symmetry_map`); the
 #: command line starts solving this basis while torch loads.
 SYMMETRY_K_FINAL = 80
+
+#: Consistent ZoomOut's defaults (:func:`torchfmap.fmap.network.consistent_zoomout`): from the
+#: pairwise maps' leading 100 × 100 blocks to 200 by 10, latent dimension 0.9 k, edges weighted by
+#: their triangles and their distance from orthogonal, pairwise transposes, 1500 samples per shape.
+#: Measured on FAUST_r (6 scans of person 0, a proxy error ×100): starting at 100 kept the learned
+#: maps' accuracy (1.29 against 1.30 pairwise; 1.39 from 20 or 50); the classical maps of person 8,
+#: a third of them with swapped limbs (pairwise 5.47), came to 1.67 from 100 and 1.68 from 20.
+CZO_DEFAULTS = {"k_init": 100, "k_final": 200, "step": 10, "latent_ratio": 0.9, "weighting": "both",
+                "isometric": True, "samples": 1500}

@@ -1,5 +1,6 @@
 """The classical functional-map pipeline: solve, convert, refine, transfer (see the package docstring for the map convention)."""
 from .algebra import compose, invert, shape_difference_area, shape_difference_conformal, transfer_function, transfer_labels, transfer_labels_p2p
+from .network import consistent_latent_basis, consistent_zoomout, cycle_consistency_error, latent_fmaps
 from .convert import adjoint_fmap_to_pointmap, fmap_to_pointmap, knn, pointmap_to_fmap
 from .quality import orthogonality_error, select_pointmap
 from .refine import icp_refine, zoomout
@@ -11,4 +12,5 @@ __all__ = [
     "icp_refine", "zoomout", "orthogonality_error", "select_pointmap",
     "compose", "invert", "transfer_function", "transfer_labels", "transfer_labels_p2p",
     "shape_difference_area", "shape_difference_conformal",
+    "consistent_latent_basis", "consistent_zoomout", "cycle_consistency_error", "latent_fmaps",
 ]
