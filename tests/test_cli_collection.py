@@ -22,7 +22,9 @@ def test_match_collection_writes_every_ordered_pair(tmp_path, make_bumpy_sphere,
         inverse[name] = inv  # src vertex v is vertex inv[v] of the copy
     (folder / "notes.txt").write_text("not a mesh\n")
     out = tmp_path / "maps"
-    assert main(["match-collection", str(folder), "-o", str(out), "--k-init", "10"]) == 0
+    png = tmp_path / "collection.png"
+    assert main(["match-collection", str(folder), "-o", str(out), "--k-init", "10", "--png", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     stdout = capsys.readouterr().out
     assert "cycle-consistency error" in stdout and "-> " in stdout
     names = sorted(p.name for p in out.iterdir())

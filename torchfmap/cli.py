@@ -386,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
     p.add_argument("--pairwise-only", action="store_true",
                    help="write the pairwise maps, without the synchronisation")
+    p.add_argument("--png", default=None, metavar="PICTURE.png",
+                   help="also draw every shape coloured by the first one's coordinates through the maps "
+                        "(at most 8 shapes drawn)")
     _add_match_options(p)
 
     p = sub.add_parser("symmetry", help="find the intrinsic mirror image of every vertex of a mesh",
@@ -970,12 +973,22 @@ def cmd_match_collection(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     for (a, b), p2p in res.maps.items():
         _write_map(out_dir / f"{a}__{b}.txt", p2p)
+    if args.png is not None:
+        from .viz import coordinate_colors, render_shapes, transfer_colors
+
+        shown = [s.original for s in prepared[:8]]
+        first = coordinate_colors(shown[0].verts)
+        colors = [first] + [transfer_colors(first, s, res.maps[res.names[0], res.names[i + 1]])
+                            for i, s in enumerate(shown[1:])]
+        render_shapes(shown, colors, args.png, f"{folder.name}: colours of {res.names[0]} through the "
+                      + ("pairwise" if args.pairwise_only else "consistent") + " maps")
     for name, sec in res.timings.items():
         print(f"  {name:<12s} {_fmt_s(sec):>10s}")
     cyc = res.cycle_error
     print(f"cycle-consistency error of the functional maps: {cyc['before']:.3g} pairwise"
           + (f" -> {cyc['after']:.2g} consistent" if "after" in cyc else ""))
-    print(f"wrote {len(res.maps)} maps to {out_dir}/ in {_fmt_s(time.perf_counter() - t0)}")
+    print(f"wrote {len(res.maps)} maps to {out_dir}/" + (f" and {args.png}" if args.png else "")
+          + f" in {_fmt_s(time.perf_counter() - t0)}")
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Offscreen pictures (matplotlib's Agg canvas, no pyplot or display needed): correspondences, segmentations, accuracy curves, functional maps.
+"""Offscreen pictures (matplotlib's Agg canvas, no pyplot or display needed): correspondences,
+segmentations, collections, accuracy curves, functional maps.
 
 Meshes are drawn with a painter's algorithm: triangles are projected orthographically onto the
 image plane, sorted far to near and filled with flat, lightly shaded face colours in one
@@ -11,7 +12,7 @@ body scans such as FAUST); ``azimuth`` turns the shapes about the up axis before
 from __future__ import annotations
 
 import os
-from typing import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -20,7 +21,8 @@ from matplotlib.figure import Figure
 
 from .shape import Shape
 
-__all__ = ["coordinate_colors", "transfer_colors", "render_correspondence", "render_labels", "plot_pck", "plot_matrix"]
+__all__ = ["coordinate_colors", "transfer_colors", "render_correspondence", "render_labels", "render_shapes",
+           "plot_pck", "plot_matrix"]
 
 _UP_AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -134,26 +136,43 @@ def render_correspondence(
     if p2p.size and (p2p.min() < 0 or p2p.max() >= target.n_verts):
         raise ValueError(f"the map has target indices outside [0, {target.n_verts})")
     src_col = coordinate_colors(source.verts)
-    tgt_col = transfer_colors(src_col, target, p2p)
+    render_shapes([source, target], [src_col, transfer_colors(src_col, target, p2p)], path, title,
+                  titles=[f"{label}: {s.name or 'shape'}\n{s.n_verts} vertices"
+                          for label, s in (("source", source), ("target", target))],
+                  up=up, azimuth=azimuth, dpi=dpi, size=size)
+
+
+def render_shapes(shapes: Sequence[Shape], colors: Sequence[np.ndarray], path: str | os.PathLike,
+                  title: str | None = None, *, titles: Sequence[str] | None = None, up: str = "y",
+                  azimuth: float = 0.0, dpi: int = 120, size: float = 4.0) -> None:
+    """Write a PNG of shapes side by side, same camera and scale, each with its vertex colours.
+
+    Args:
+        shapes: the shapes (meshes or point clouds); colors: ``[n_i, 3]`` RGB in ``[0, 1]`` per shape.
+        path: the PNG file to write; title: figure title; titles: one per panel (default the names).
+        up, azimuth: the view, as :func:`render_correspondence`; dpi, size: resolution and panel height (inches).
+    """
+    if len(colors) != len(shapes) or any(len(c) != s.n_verts for c, s in zip(colors, shapes)):
+        raise ValueError("give one [n_verts, 3] colour array per shape")
     R = _view_rotation(up, azimuth)
     cams = []
-    for s in (source, target):
+    for s in shapes:
         v = s.verts @ R.T
         cams.append(v - 0.5 * (v.min(0) + v.max(0)))  # centre each shape's bounding box
-    # Same camera and scale for both panels: limits cover the larger of the two shapes.
+    # Same camera and scale for every panel: limits cover the largest shape.
     ext = np.max([c[:, :2].max(0) - c[:, :2].min(0) for c in cams], axis=0)
     hx, hy = 0.52 * max(ext[0], 1e-12), 0.52 * max(ext[1], 1e-12)
-    aspect = hx / hy
-    width = size * float(np.clip(aspect, 0.8, 2.0))  # room for the panel titles
-    fig = Figure(figsize=(2 * width, size + (0.7 if title else 0.4)), dpi=dpi)
-    axes = fig.subplots(1, 2)
-    for ax, cam, s, col, label in zip(axes, cams, (source, target), (src_col, tgt_col), ("source", "target")):
-        _draw_mesh(ax, cam, s.faces, col)
+    width = size * float(np.clip(hx / hy, 0.8, 2.0))  # room for the panel titles
+    fig = Figure(figsize=(len(shapes) * width, size + (0.7 if title else 0.4)), dpi=dpi)
+    axes = np.atleast_1d(fig.subplots(1, len(shapes)))
+    names = titles if titles is not None else [s.name or "shape" for s in shapes]
+    for ax, cam, s, col, label in zip(axes, cams, shapes, colors, names):
+        _draw_mesh(ax, cam, s.faces, np.asarray(col, dtype=np.float64))
         ax.set_xlim(-hx, hx)
         ax.set_ylim(-hy, hy)
         ax.set_aspect("equal")
         ax.set_axis_off()
-        ax.set_title(f"{label}: {s.name or 'shape'}\n{s.n_verts} vertices", fontsize=9)
+        ax.set_title(label, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=11)
     fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.86 if title else 0.9, wspace=0.02)
@@ -171,23 +190,9 @@ def render_labels(source: Shape, target: Shape, labels_source: np.ndarray, label
     from matplotlib import colormaps
 
     cmap = colormaps["tab20"]
-    R = _view_rotation(up, azimuth)
-    fig = Figure(figsize=(8, 4.6), dpi=120)
-    axes = fig.subplots(1, 2)
-    cams = [s.verts @ R.T for s in (source, target)]
-    cams = [v - 0.5 * (v.min(0) + v.max(0)) for v in cams]
-    half = 0.52 * max(float(np.ptp(v[:, :2], 0).max()) for v in cams)  # one scale for both panels
-    for ax, s, v, lab, side in zip(axes, (source, target), cams, (labels_source, labels_target), ("source", "target")):
-        _draw_mesh(ax, v, s.faces, np.asarray(cmap(np.asarray(lab) % 20))[:, :3])
-        ax.set_xlim(-half, half)
-        ax.set_ylim(-half, half)
-        ax.set_aspect("equal")
-        ax.set_axis_off()
-        ax.set_title(f"{side}: {s.name}", fontsize=9)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.88, wspace=0.02)
-    _save(fig, path, 120)
+    colors = [np.asarray(cmap(np.asarray(lab) % 20))[:, :3] for lab in (labels_source, labels_target)]
+    render_shapes([source, target], colors, path, title, titles=[f"source: {source.name}", f"target: {target.name}"],
+                  up=up, azimuth=azimuth)
 
 
 def plot_pck(
