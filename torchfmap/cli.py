@@ -581,17 +581,24 @@ def _match_pairs(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_render(args: argparse.Namespace) -> int:
+def _shapes_and_map(args: argparse.Namespace):
+    """``(source, target, p2p, title)`` of the commands that draw a map file: the shapes as the
+    files have them (the map file's vertices), the map checked against them."""
     from .shape import load_shape
-    from .viz import render_correspondence
 
-    t0 = time.perf_counter()
     for p in (args.source, args.target):
         if not Path(p).exists():
             raise CLIError(f"{p}: no such file")
     source, target = load_shape(args.source, validate=False), load_shape(args.target, validate=False)
     p2p = read_map_file(args.map, source.n_verts, target.n_verts)
-    title = args.title if args.title is not None else f"{source.name} -> {target.name}"
+    return source, target, p2p, args.title if args.title is not None else f"{source.name} -> {target.name}"
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from .viz import render_correspondence
+
+    t0 = time.perf_counter()
+    source, target, p2p, title = _shapes_and_map(args)
     render_correspondence(source, target, p2p, args.output, title=title, up=args.up, azimuth=args.azimuth)
     print(f"wrote {args.output} ({_fmt_s(time.perf_counter() - t0)})")
     return 0
@@ -888,22 +895,17 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     else:
         fmt = "%d" if kind == "labels" or integer_colors else "%.8g"
         _write_atomically(out, lambda fh: np.savetxt(fh, moved, fmt=fmt))
-    summary = f"{len(np.unique(moved))} distinct labels" if kind == "labels" else f"{moved.reshape(len(moved), -1).shape[1]} columns"
+    summary = (f"{len(np.unique(moved))} distinct labels" if kind == "labels"
+               else f"{moved.reshape(len(moved), -1).shape[1]} columns")
     print(f"wrote {out}: {T.n_original} rows ({summary}) via {via}; {how}; {_fmt_s(time.perf_counter() - t0)}")
     return 0
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .shape import load_shape
     from .viewer import write_viewer
 
     t0 = time.perf_counter()
-    for p in (args.source, args.target):
-        if not Path(p).exists():
-            raise CLIError(f"{p}: no such file")
-    source, target = load_shape(args.source, validate=False), load_shape(args.target, validate=False)
-    p2p = read_map_file(args.map, source.n_verts, target.n_verts)
-    title = args.title if args.title is not None else f"{source.name} -> {target.name}"
+    source, target, p2p, title = _shapes_and_map(args)
     write_viewer(source, target, p2p, args.output, title=title, up=args.up)
     size = Path(args.output).stat().st_size / 2**20
     print(f"wrote {args.output} ({size:.1f} MiB, self-contained; {_fmt_s(time.perf_counter() - t0)})")
