@@ -200,7 +200,8 @@ def _network_maps(fmaps_t2s: dict[Pair, torch.Tensor], names: list[str]) -> dict
 
 
 def synchronize(shapes: Sequence[PreparedShape], pairwise_fmaps: dict[Pair, torch.Tensor], *,
-                pairwise: dict[Pair, np.ndarray] | None = None, k_init: int = 100, k_final: int = 200, step: int = 10,
+                pairwise: dict[Pair, np.ndarray] | None = None, k_init: int | None = None, k_final: int = 200,
+                step: int = 10,
                 latent_ratio: float = 0.9, weighting: str = "both", isometric: bool = True,
                 samples: int | None = 1500, progress: bool = False,
                 callback: Callable[[int], None] | None = None) -> CollectionResult:
@@ -214,7 +215,8 @@ def synchronize(shapes: Sequence[PreparedShape], pairwise_fmaps: dict[Pair, torc
         pairwise: the matched pairs' point maps ``{(source, target): p2p [n_source]}``, kept in
             the result (and measured for ``pointmap_cycle_error["before"]``) when given.
         k_init, k_final, step, latent_ratio, weighting, isometric: of
-            :func:`~torchfmap.fmap.network.consistent_zoomout`.
+            :func:`~torchfmap.fmap.network.consistent_zoomout`; ``k_init=None`` starts from the
+            pairwise maps' full size (at most ``k_final``), so that no refinement they had is thrown away.
         samples: farthest-point samples per shape for the intermediate iterations (``None``: all).
         progress: a bar on stderr over the map sizes; callback: called with each size reached.
 
@@ -227,6 +229,8 @@ def synchronize(shapes: Sequence[PreparedShape], pairwise_fmaps: dict[Pair, torc
         if s not in index or t not in index:
             raise ValueError(f"map {s} -> {t} names a shape not in the collection ({', '.join(names)})")
     n = len(shapes)
+    if k_init is None:
+        k_init = min(_common_size(pairwise_fmaps), k_final)
     t0 = time.perf_counter()
     ensure_bases(list(shapes), k_final)
     bases = [s.basis(k_final) for s in shapes]

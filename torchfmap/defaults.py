@@ -83,10 +83,11 @@ def check_partial_options(given: dict[str, Any], landmarks: bool = False) -> Non
 SYMMETRY_K_FINAL = 80
 
 #: Consistent ZoomOut's defaults (:func:`torchfmap.fmap.network.consistent_zoomout`): from the
-#: pairwise maps' leading 100 × 100 blocks to 200 by 10, latent dimension 0.9 k, edges weighted by
-#: their triangles and their distance from orthogonal, pairwise transposes, 1500 samples per shape.
-#: Measured on FAUST_r (6 scans of person 0, a proxy error ×100): starting at 100 kept the learned
-#: maps' accuracy (1.29 against 1.30 pairwise; 1.39 from 20 or 50); the classical maps of person 8,
-#: a third of them with swapped limbs (pairwise 5.47), came to 1.67 from 100 and 1.68 from 20.
-CZO_DEFAULTS = {"k_init": 100, "k_final": 200, "step": 10, "latent_ratio": 0.9, "weighting": "both",
+#: pairwise maps' full size (``k_init=None``: 100 for the classical maps, 200 for the learned ones)
+#: to 200 by 10, latent dimension 0.9 k, edges weighted by their triangles and their distance from
+#: orthogonal, pairwise transposes, 1500 samples per shape. Measured on FAUST_r 000–005 (30 pairs,
+#: 500 ground-truth points): the learned maps (pairwise 1.18, heat geodesics) come to 1.14 from 200,
+#: 1.16 from 150, and lost 0.04 from 100; the classical maps of person 8, a third with swapped limbs
+#: (pairwise 8.31, exact), come to 1.86 from 100.
+CZO_DEFAULTS = {"k_init": None, "k_final": 200, "step": 10, "latent_ratio": 0.9, "weighting": "both",
                 "isometric": True, "samples": 1500}
