@@ -101,16 +101,18 @@ def _through_fmap(values: np.ndarray, labels: bool, C_st, source, target) -> np.
     shapes' cores (the vertices the bases live on)."""
     import torch
 
+    from .fmap.algebra import transfer_function, transfer_labels
+
     ky, kx = C_st.shape
     bs, bt = source.basis(kx, dtype=torch.float64), target.basis(ky, dtype=torch.float64)
     core = values[source.from_core]
-    if labels:
+    C_st = C_st.to(torch.float64)
+    if labels:  # any integer ids: carried as 0 .. n_ids - 1, then named back
         ids, inverse = np.unique(core, return_inverse=True)
-        f = torch.nn.functional.one_hot(torch.as_tensor(inverse.reshape(-1)), len(ids)).double()
+        out = ids[transfer_labels(torch.as_tensor(inverse.reshape(-1)), C_st, bs, bt, n_labels=len(ids)).numpy()]
     else:
-        f = torch.as_tensor(core, dtype=torch.float64)
-    out = bt.reconstruct(C_st.to(torch.float64) @ bs.project(f)).numpy()
-    out = ids[out.argmax(-1)] if labels else out.astype(np.result_type(values.dtype, np.float32))
+        out = transfer_function(torch.as_tensor(core, dtype=torch.float64), C_st, bs, bt).numpy()
+        out = out.astype(np.result_type(values.dtype, np.float32))
     return out[target.to_core]
 
 
