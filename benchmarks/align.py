@@ -15,9 +15,10 @@ the kept pairs (m); time in seconds (one thread).
 
 Part 2 (pre-alignment). The first ``--pairs`` pairs of ``test_pairs.txt``; each target turned by a
 random rotation of SO(3) (seeded per pair); ``torchfmap.match(source, target, model="faust_r_xyz")``
-on the unrotated target, on the rotated one, and on the rotated one after
-``torchfmap.align.prealign_rotation`` has turned it back onto the source's orientation (the point
-map indexes the same vertices in every case). Mean geodesic error on the target / √area × 100.
+on the unrotated and on the rotated target, each without and with ``prealign=True`` (the best
+rigid ICP fits of each shape onto the other turn the network's input; the candidate maps are
+compared after ZoomOut). The point map indexes the same vertices in every case. Mean geodesic
+error on the target / √area × 100.
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ import numpy as np
 from _results import FAUST_R, existing_data
 
 import torchfmap as tfm
-from torchfmap.align import prealign_rotation, register_rigid, rotation_angle
+from torchfmap.align import register_rigid, rotation_angle
 from torchfmap.data import read_pairs_file, read_vts
 from torchfmap.data.remesh import subdivide
 from torchfmap.eval import GeodesicDistances, geodesic_error
@@ -113,28 +114,29 @@ def icp_table(data, n_shapes: int) -> None:
 
 def match_table(data, n_pairs: int) -> None:
     pairs = read_pairs_file(data / "test_pairs.txt")[:n_pairs]
-    errs = {"unrotated": [], "rotated": [], "rotated+prealign": []}
-    secs = []
+    errs: dict[str, list[float]] = {}
+    secs: dict[str, list[float]] = {}
     for p, (a, b) in enumerate(pairs):
         sa, sb = (tfm.load_shape(data / "off" / f"{n}.off") for n in (a, b))
         ca, cb = (read_vts(data / "corres" / f"{n}.vts", s.n_verts) for n, s in ((a, sa), (b, sb)))
         geo = GeodesicDistances(sb)
         R = random_rotation("so3", generator=__import__("torch").Generator().manual_seed(p)).numpy()
         rotated = tfm.Shape(sb.verts @ R.T, sb.faces, name=f"{b}_rot")
-        t0 = time.perf_counter()
-        Rp = prealign_rotation(PreparedShape(rotated, cache=False), PreparedShape(sa, cache=False))
-        secs.append(time.perf_counter() - t0)
-        back = tfm.Shape(rotated.verts @ Rp.T, sb.faces, name=f"{b}_prealigned")
-        for key, tgt in (("unrotated", sb), ("rotated", rotated), ("rotated+prealign", back)):
-            p2p = tfm.match(sa, tgt, model="faust_r_xyz").p2p_s2t
-            errs[key].append(100 * float(geodesic_error(sb, p2p, ca, cb, geo=geo).mean()))
-        print(f"  {a} -> {b}: " + "  ".join(f"{k} {v[-1]:6.2f}" for k, v in errs.items())
-              + f"  (prealign {secs[-1]:.2f} s, residual turn {math.degrees(rotation_angle(Rp @ R)):.0f}°)", flush=True)
-    print("\n| target | mean geodesic error ×100 | pairs |")
-    print("|---|---|---|")
+        line = []
+        for key, tgt in (("unrotated", sb), ("rotated", rotated)):
+            PreparedShape(tgt).basis(200)  # solved (and cached) outside the timing
+            for pre in (False, True):
+                name = key + (" + prealign" if pre else "")
+                t0 = time.perf_counter()
+                p2p = tfm.match(sa, tgt, model="faust_r_xyz", prealign=pre).p2p_s2t
+                secs.setdefault(name, []).append(time.perf_counter() - t0)
+                errs.setdefault(name, []).append(100 * float(geodesic_error(sb, p2p, ca, cb, geo=geo).mean()))
+                line.append(f"{name} {errs[name][-1]:6.2f}")
+        print(f"  {a} -> {b}: " + "  ".join(line), flush=True)
+    print("\n| target | mean geodesic error ×100 | max | s / pair | pairs |")
+    print("|---|---|---|---|---|")
     for k, v in errs.items():
-        print(f"| {k} | {np.mean(v):.2f} | {len(v)} |")
-    print(f"\nprealign_rotation: {np.mean(secs):.2f} s per pair (24 starts, trim 0.1, 5k vertices each)")
+        print(f"| {k} | {np.mean(v):.2f} | {np.max(v):.2f} | {np.mean(secs[k]):.1f} | {len(v)} |")
 
 
 def main() -> int:

@@ -13,6 +13,7 @@ from torchfmap.align import (
     align_shape,
     kabsch,
     prealign_rotation,
+    prealign_rotations,
     register_rigid,
     rigid_icp,
     rotation_angle,
@@ -198,6 +199,25 @@ def test_align_shape_and_prealign(make_bumpy_sphere):
     A, B = PreparedShape(s, cache=False), PreparedShape(moved, cache=False)
     Rp = prealign_rotation(B, A)
     assert np.abs(B.verts @ Rp.T - A.verts).max() < 1e-8
+    fits = prealign_rotations(B, A, n=3)
+    assert 1 <= len(fits) <= 3 and np.abs(B.verts @ fits[0].T - A.verts).max() < 1e-8  # the best fit first
+    for i, Ri in enumerate(fits):
+        assert abs(np.linalg.det(Ri) - 1) < 1e-10
+        assert all(rotation_angle(Ri, Rj) >= np.pi / 4 - 1e-9 for Rj in fits[:i])  # distinct local fits
+
+
+def test_prealign_rotations_offers_the_second_fit_of_a_symmetric_shape():
+    """An elongated box fits itself upside down as well as upright (the RMS cannot tell them apart):
+    both turns must be offered."""
+    import trimesh
+
+    box = trimesh.creation.box([1.0, 2.0, 4.0]).subdivide().subdivide()
+    A = PreparedShape(Shape(box.vertices, box.faces, name="box"), cache=False)
+    fits = prealign_rotations(A, A, n=4, n_starts=24)
+    angles = sorted(rotation_angle(R) for R in fits)
+    assert angles[0] < 1e-6 and any(abs(a - np.pi) < 1e-6 for a in angles), angles
+    with pytest.raises(ValueError, match="n >= 1"):
+        prealign_rotations(A, A, n=0)
 
 
 def test_icp_rejects_bad_input():

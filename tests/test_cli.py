@@ -398,6 +398,10 @@ def test_rotations_flag_needs_a_model(tmp_path, capsys):
     assert rc != 0
     err = capsys.readouterr().err
     assert "--rotations" in err and "learned" in err
+    rc = main(["match", str(a), str(a), "-o", str(tmp_path / "m.txt"), "--prealign"])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert "--prealign" in err and "learned" in err
 
 
 # ---------------------------------------------------------------------------------------- symmetry

@@ -83,3 +83,26 @@ def test_zoomout_must_grow_the_networks_map(faust_dir: Path):
     k = int(load_model("pretrained").config["k"])
     with pytest.raises(ValueError, match=f"would not grow the network's map of size k={k}"):
         match_with_model(sa, sb, "pretrained", k_final=k)
+
+
+def test_prealign_rescues_a_turned_target(faust_dir: Path):
+    """080 -> 085 with 085 turned by a random rotation: the xyz network reads the turned pose as
+    another (60.2 measured); with prealign one of the ICP fits turns it back (1.19 measured)."""
+    from torchfmap.features import random_rotation
+
+    a, b = "tr_reg_080", "tr_reg_085"
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    import torch
+
+    R = random_rotation("so3", generator=torch.Generator().manual_seed(1)).numpy()
+    turned = tfm.Shape(sb.verts @ R.T, sb.faces, name=b + "_turned")
+    plain = match_with_model(sa, turned, "faust_r_xyz")
+    aligned = match_with_model(sa, turned, "faust_r_xyz", prealign=True)
+    e_plain, e_aligned = (evaluate_pairs({0: (turned, None)}, [(0, r.p2p_s2t, ca, cb)])[0].mean()
+                          for r in (plain, aligned))
+    assert e_plain > 0.2 and e_aligned < 0.03, (e_plain, e_aligned)
+    with pytest.raises(ValueError, match="prealign applies to models that read coordinates"):
+        match_with_model(sa, turned, "pretrained", prealign=True)
+    with pytest.raises(ValueError, match="prealign needs ZoomOut"):
+        match_with_model(sa, turned, "faust_r_xyz", prealign=True, refine="none")

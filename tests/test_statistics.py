@@ -276,7 +276,7 @@ def test_bad_input_messages():
         generalized_procrustes(x)
     with pytest.raises(ValueError, match="non-finite"):
         generalized_procrustes(np.full((3, 10, 3), np.nan))
-    with pytest.raises(ValueError, match="weights has 4 entries"):
+    with pytest.raises(ValueError, match=r"weights of shape \[4\] do not fit"):
         generalized_procrustes(np.random.default_rng(0).normal(size=(3, 10, 3)), weights=np.ones(4))
     with pytest.raises(ValueError, match="k must be between 1 and B - 1"):
         pca(np.random.default_rng(0).normal(size=(3, 10, 3)), 3)

@@ -6,8 +6,8 @@ al. 1987, Umeyama 1991); :mod:`torchfmap.analysis.statistics` (Procrustes, GPA) 
 :func:`rigid_icp` finds the motion without correspondences: nearest neighbours in a k-d tree,
 optionally trimmed (Chetverikov et al. 2002), from several initial rotations, keeping the one
 with the lowest (trimmed) RMS. :func:`align_shape` moves a :class:`~torchfmap.Shape` onto another
-and :func:`prealign_rotation` gives the rotation that brings one prepared shape onto another's
-orientation, for models that read coordinates (``faust_r_xyz``).
+and :func:`prealign_rotation` / :func:`prealign_rotations` give the rotation(s) that bring one
+prepared shape onto another's orientation, for models that read coordinates (``faust_r_xyz``).
 
 Every motion is applied to row vectors: ``moved = s * P @ R.T + t``.
 """
@@ -21,55 +21,18 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from .points import as_tensor, back, check_points, normalised_weights
+
 if TYPE_CHECKING:
     from .prepared import PreparedShape
     from .shape import Shape
 
-__all__ = ["ICPResult", "align_shape", "kabsch", "kabsch_rotation", "prealign_rotation", "register_rigid",
+__all__ = ["ICPResult", "align_shape", "kabsch", "kabsch_rotation", "prealign_rotation", "prealign_rotations",
+           "register_rigid",
            "rigid_icp", "rotation_angle", "start_rotations"]
 
 
 # ------------------------------------------------------------------------------------------ Kabsch
-def _as_tensor(x: Any, name: str) -> tuple[torch.Tensor, Any]:
-    """``(tensor, numpy dtype or None)``: numpy inputs become float64 tensors; the dtype is where to cast back."""
-    if isinstance(x, torch.Tensor):
-        return x, None
-    try:
-        arr = np.asarray(x)
-        dt = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.dtype(np.float64)
-        return torch.from_numpy(np.asarray(arr, dtype=np.float64)), dt
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a tensor or an array of numbers") from None
-
-
-def _back(t: torch.Tensor, np_dtype: Any) -> Any:
-    return t if np_dtype is None else t.detach().cpu().numpy().astype(np_dtype, copy=False)
-
-
-def _check_points(x: torch.Tensor, name: str) -> None:
-    if x.dim() not in (2, 3) or x.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape [n, 3] or [B, n, 3], got {list(x.shape)}")
-    if not x.is_floating_point():
-        raise ValueError(f"{name} must hold floating-point coordinates, got {x.dtype}")
-    if x.shape[-2] == 0:
-        raise ValueError(f"{name} has no points")
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{name} has non-finite coordinates")
-
-
-def _normalised_weights(weights: Any, n: int, like: torch.Tensor) -> torch.Tensor:
-    """``[n]`` or ``[B, n]`` non-negative weights summing to 1 along the last axis (uniform when ``None``)."""
-    if weights is None:
-        return torch.full((n,), 1.0 / n, dtype=like.dtype, device=like.device)
-    w = (weights if isinstance(weights, torch.Tensor) else torch.as_tensor(np.asarray(weights, dtype=np.float64)))
-    w = w.to(dtype=like.dtype, device=like.device)
-    if w.shape[-1] != n or w.dim() > like.dim() - 1:
-        raise ValueError(f"weights of shape {list(w.shape)} do not fit {n} points")
-    if not torch.isfinite(w).all() or (w < 0).any() or (w.sum(-1) <= 0).any():
-        raise ValueError("weights must be finite, non-negative and not all zero")
-    return w / w.sum(-1, keepdim=True)
-
-
 def kabsch_rotation(x: Any, y: Any, weights: Any = None) -> tuple[Any, Any]:
     """The rotation ``R`` (det +1) minimising ``Σ_j w_j |R x_j − y_j|²`` for *centred* points.
 
@@ -82,10 +45,10 @@ def kabsch_rotation(x: Any, y: Any, weights: Any = None) -> tuple[Any, Any]:
         ``(R [..., 3, 3], corr [...])``: ``corr = Σ_j w_j y_jᵀ R x_j``, the maximised correlation;
         the optimal uniform scale of ``x`` onto ``y`` is ``corr / Σ_j w_j |x_j|²``.
     """
-    xt, np_dtype = _as_tensor(x, "x")
-    yt, _ = _as_tensor(y, "y")
+    xt, np_dtype = as_tensor(x, "x")
+    yt, _ = as_tensor(y, "y")
     yt = yt.to(dtype=xt.dtype, device=xt.device)
-    w = _normalised_weights(weights, xt.shape[-2], xt)
+    w = normalised_weights(weights, xt.shape[-2], xt)
     cov = yt.transpose(-1, -2) @ (w[..., :, None] * xt)  # [..., 3, 3] = Σ w y xᵀ
     U, S, Vh = torch.linalg.svd(cov)
     # If the best orthogonal fit is a reflection, flipping the axis of the smallest singular value
@@ -96,7 +59,7 @@ def kabsch_rotation(x: Any, y: Any, weights: Any = None) -> tuple[Any, Any]:
     D = torch.ones(S.shape, dtype=S.dtype, device=S.device)
     D[..., -1] = d
     R = (U * D[..., None, :]) @ Vh
-    return _back(R, np_dtype), _back((S * D).sum(-1), np_dtype)
+    return back(R, np_dtype), back((S * D).sum(-1), np_dtype)
 
 
 def kabsch(P: Any, Q: Any, scale: bool = False, weights: Any = None) -> tuple[Any, ...]:
@@ -116,14 +79,14 @@ def kabsch(P: Any, Q: Any, scale: bool = False, weights: Any = None) -> tuple[An
         ``Q ≈ s * P @ R.T + t`` (batched: a leading ``[B]`` on each). Same kind (torch or numpy),
         dtype and device as ``P``; ``t`` in the units of ``Q``.
     """
-    p, np_dtype = _as_tensor(P, "P")
-    q, _ = _as_tensor(Q, "Q")
-    _check_points(p, "P")
-    _check_points(q, "Q")
+    p, np_dtype = as_tensor(P, "P")
+    q, _ = as_tensor(Q, "Q")
+    check_points(p, "P")
+    check_points(q, "Q")
     q = q.to(dtype=p.dtype, device=p.device)
     if p.shape != q.shape:
         raise ValueError(f"P and Q must have the same shape, got {list(p.shape)} and {list(q.shape)}")
-    w = _normalised_weights(weights, p.shape[-2], p)
+    w = normalised_weights(weights, p.shape[-2], p)
     wc = w[..., :, None]
     cp, cq = (wc * p).sum(-2), (wc * q).sum(-2)
     x = p - cp[..., None, :]
@@ -133,8 +96,8 @@ def kabsch(P: Any, Q: Any, scale: bool = False, weights: Any = None) -> tuple[An
     else:
         s = torch.ones(corr.shape, dtype=p.dtype, device=p.device)
     t = cq - s[..., None] * (R @ cp[..., :, None])[..., 0]
-    out = (_back(R, np_dtype), _back(t, np_dtype))
-    return (*out, _back(s, np_dtype)) if scale else out
+    out = (back(R, np_dtype), back(t, np_dtype))
+    return (*out, back(s, np_dtype)) if scale else out
 
 
 def rotation_angle(R_a: Any, R_b: Any | None = None) -> float:
@@ -206,6 +169,7 @@ class ICPResult:
         converged: whether the motion stopped changing (below ``tol``) before ``max_iter``.
         start: index into :func:`start_rotations` of the start that won.
         start_rms: ``[n_starts]`` trimmed RMS of every start after the coarse stage.
+        start_R: ``[n_starts, 3, 3]`` the rotation each start reached in the coarse stage.
     """
 
     R: np.ndarray
@@ -216,6 +180,7 @@ class ICPResult:
     converged: bool
     start: int = 0
     start_rms: np.ndarray | None = None
+    start_R: np.ndarray | None = None
 
 
 def _numpy_points(x: Any, name: str) -> np.ndarray:
@@ -457,15 +422,16 @@ def register_rigid(source_verts: Any, target_verts: Any, *, target_faces: Any = 
     pivot = R0 @ c_src + t0  # where init puts the source centroid: the starts turn about it
     plane = method == "plane"
     starts = start_rotations(n_starts)
-    best, start_rms = 0, None
+    best, start_rms, start_R = 0, None, None
     if n_starts > 1:
         rng = np.random.default_rng(seed)
         sub = src if src.shape[0] <= n_coarse else src[rng.choice(src.shape[0], n_coarse, replace=False)]
-        start_rms = np.empty(n_starts)
+        start_rms, start_R = np.empty(n_starts), np.empty((n_starts, 3, 3))
         for i, S in enumerate(starts):
             Ri = S @ R0
-            start_rms[i] = _icp_loop(sub, target, plane, Ri, pivot - s0 * Ri @ c_src, s0, max_iter=coarse_iter,
-                                     tol=tol, trim=trim, scale=scale, size=size, surface=False)[3]
+            start_R[i], _, _, start_rms[i], _, _ = _icp_loop(sub, target, plane, Ri, pivot - s0 * Ri @ c_src, s0,
+                                                             max_iter=coarse_iter, tol=tol, trim=trim, scale=scale,
+                                                             size=size, surface=False)
         start_rms = np.where(np.isfinite(start_rms), start_rms, np.inf)  # a start may diverge
         cand = int(np.argmin(start_rms))
         if start_rms[cand] < 0.99 * start_rms[0] - 1e-12 * size:
@@ -481,7 +447,7 @@ def register_rigid(source_verts: Any, target_verts: Any, *, target_faces: Any = 
         R, t, s, rms, more, conv = _icp_loop(src, target, True, R, t, s, max_iter=min(max_iter, 30), tol=tol, trim=trim,
                                              scale=scale, size=size, surface=True)
         it += more
-    return ICPResult(R, t, float(s), rms, it, conv, best, start_rms)
+    return ICPResult(R, t, float(s), rms, it, conv, best, start_rms, start_R)
 
 
 def rigid_icp(source_verts: Any, target_verts: Any, *, target_faces: Any = None, max_iter: int = 100,
@@ -549,3 +515,45 @@ def prealign_rotation(moving: PreparedShape, fixed: PreparedShape, **icp: Any) -
     """
     icp = {"trim": 0.1, **icp}
     return register_rigid(moving.verts, fixed.verts, **icp).R
+
+
+def prealign_rotations(moving: PreparedShape, fixed: PreparedShape, n: int = 3, *, min_angle: float = math.pi / 4,
+                       **icp: Any) -> list[np.ndarray]:
+    """Up to ``n`` distinct rotations ``R`` ``[3, 3]`` (``moving.verts @ R.T``) that fit ``moving``
+    onto ``fixed`` by rigid ICP, the best (lowest trimmed RMS) first: candidates for a caller that
+    ranks them by something other than the RMS, such as the quality of a map.
+
+    Between different poses of one body the lowest RMS is not always the right orientation (FAUST_r
+    007 onto 002: upside down), yet the right one is among the few best local fits. The starts of
+    :func:`register_rigid` are ranked by their coarse RMS; a start whose coarse rotation lies within
+    ``min_angle`` radians of a better one's is the same fit and is skipped; the ``n`` distinct best
+    are refined with every point.
+
+    Args:
+        moving, fixed: :class:`~torchfmap.prepared.PreparedShape` (centred, unit area).
+        n: rotations returned at most; min_angle: radians between two kept rotations.
+        **icp: options of :func:`register_rigid` (default here: 24 starts, ``trim=0.1``).
+
+    Returns:
+        list of ``[3, 3]`` float64 rotations (det +1), at least one.
+    """
+    if n < 1:
+        raise ValueError(f"need n >= 1 rotations, got {n}")
+    icp = {"trim": 0.1, "n_starts": 24, **icp}
+    src, tgt = np.asarray(moving.verts, dtype=np.float64), np.asarray(fixed.verts, dtype=np.float64)
+    first = register_rigid(src, tgt, **icp)
+    kept = [first.R]
+    if first.start_rms is not None:
+        c_src, c_tgt = src.mean(0), tgt.mean(0)
+        coarse = [first.start_R[first.start]]
+        for i in np.argsort(first.start_rms):
+            if len(kept) == n:
+                break
+            Ri = first.start_R[i]
+            if not np.isfinite(first.start_rms[i]) or min(rotation_angle(Ri, K) for K in coarse) < min_angle:
+                continue
+            coarse.append(Ri)
+            res = register_rigid(src, tgt, **{**icp, "n_starts": 1, "init": (Ri, c_tgt - Ri @ c_src)})
+            if min(rotation_angle(res.R, K) for K in kept) >= min_angle:
+                kept.append(res.R)
+    return kept

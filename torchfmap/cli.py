@@ -37,7 +37,7 @@ PROG = "torchfmap"
 MESH_SUFFIXES = (".off", ".ply", ".obj")
 # argparse destinations passed to torchfmap.match under the same names
 _MATCH_OPTIONS = ("k_init", "k_final", "step", "descriptors", "refine", "w_desc", "w_lap", "w_dcomm", "w_orient",
-                  "mask", "basis", "finetune_steps", "rotations", "with_classical")
+                  "mask", "basis", "finetune_steps", "rotations", "prealign", "with_classical")
 
 
 class CLIError(ValueError):
@@ -243,6 +243,10 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help="test-time search over N orientations of each shape about the model's up axis, the candidates "
                         "compared by ||C^T C - I|| after ZoomOut (default 1: none; for xyz-input models such as "
                         "faust_r_xyz; refused for WKS input, which does not depend on orientation)")
+    g.add_argument("--prealign", action="store_true", default=None,
+                   help="for xyz-input models (faust_r_xyz) and shapes in any orientation: also try the best rigid "
+                        "ICP fits of each shape onto the other, and keep the map that is closest to an isometry after "
+                        "ZoomOut (refused for WKS input)")
     g.add_argument("--with-classical", action="store_true", default=None,
                    help="also run the classical pipeline and keep the map closer to an isometry (smaller ||C^T C - I||)")
     g = p.add_argument_group("refinement (both paths)")

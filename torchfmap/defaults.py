@@ -11,7 +11,8 @@ CLASSICAL_DEFAULTS = dict(descriptors="wks", n_descr=100, descr_step=5, k_init=2
 #: localized harmonics need a region on each shape, so they are reached from Python only).
 MATCH_BASES = ("laplacian", "cmh", "cmm")
 #: Options of the learned path and their defaults (``k``: the model's; ``up_axis``: the model's).
-MODEL_DEFAULTS = dict(k=None, finetune_steps=0, finetune_lr=None, rotations=1, up_axis=None, with_classical=False)
+MODEL_DEFAULTS = dict(k=None, finetune_steps=0, finetune_lr=None, rotations=1, up_axis=None, prealign=False,
+                      with_classical=False)
 #: ZoomOut's defaults on each path (``"auto"``: from the model's size, :func:`torchfmap.learned.zoomout_size`).
 REFINE_DEFAULTS = {"classical": dict(k_final=100, step=5), "model": dict(k_final="auto", step=5)}
 #: The basis a shipped-size model needs at most with ZoomOut's default sizes (the command line

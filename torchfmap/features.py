@@ -14,7 +14,7 @@ import torch
 from .prepared import PreparedShape
 
 __all__ = ["INPUTS", "input_channels", "input_features", "network_side", "batch_side", "axis_index",
-           "axis_rotation", "random_rotation", "rotate_input"]
+           "axis_rotation", "random_rotation", "rotate_input", "turn_input"]
 
 INPUTS = ("xyz", "wks", "xyz+wks")
 BATCHED = ("feat", "verts", "mass", "evals", "evecs")  # dense per-shape tensors that get a batch dim of 1
@@ -106,6 +106,12 @@ def random_rotation(mode: str, up_axis: int | str = 2, generator: torch.Generato
 def rotate_input(side: dict[str, Any], angle: float, axis: int | str) -> dict[str, Any]:
     """``side`` with its xyz input channels turned by ``angle`` about ``axis``; the operators are
     intrinsic and stay as they are, exactly as in the training augmentation."""
+    return turn_input(side, axis_rotation(angle, axis, dtype=torch.float64))
+
+
+def turn_input(side: dict[str, Any], R: Any) -> dict[str, Any]:
+    """``side`` with its xyz input channels ``feat[..., :3]`` turned by the ``[3, 3]`` rotation ``R``
+    (``xyz @ R.T``; torch or numpy); the intrinsic operators stay as they are."""
     feat = side["feat"]
-    R = axis_rotation(angle, axis, dtype=feat.dtype, device=feat.device)
+    R = torch.as_tensor(R, dtype=feat.dtype, device=feat.device)
     return {**side, "feat": torch.cat([feat[..., :3] @ R.T, feat[..., 3:]], -1)}

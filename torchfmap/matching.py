@@ -34,7 +34,7 @@ import torch
 from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_K_FINAL, PARTIAL_K_INIT,
                        check_partial_options, classical_basis_size, resolve_options)
 from .descriptors import landmark_wks
-from .features import axis_index, network_side, rotate_input
+from .features import axis_index, network_side, rotate_input, turn_input
 from .fmap.convert import adjoint_fmap_to_pointmap
 from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import icp_refine, zoomout
@@ -84,7 +84,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
           w_lap: float | None = None, w_dcomm: float | None = None, w_orient: float | None = None,
           mask: str | None = None, basis: str | None = None, k: int | None = None, finetune_steps: int | None = None,
           finetune_lr: float | None = None, rotations: int | None = None, up_axis: int | str | None = None,
-          with_classical: bool | None = None, refine: str | None = None, k_final: int | str | None = None,
+          prealign: bool | None = None, with_classical: bool | None = None, refine: str | None = None, k_final: int | str | None = None,
           step: int | None = None, zoomout_samples: int | None = 1500, icp_iters: int | None = None,
           landmarks: Any = None, partial: bool = False, cache: bool = True, verbose: bool = False) -> MatchResult:
     """Match ``source`` to ``target``: for each source vertex, its target vertex.
@@ -108,6 +108,9 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     finetune_lr (per-pair Adam steps of the unsupervised loss, on a copy; lr default 1e-3),
     rotations (test-time search over ``rotations`` orientations of each shape about ``up_axis``,
     for models that read coordinates; default axis: the one the model was trained with),
+    prealign (for models that read coordinates, shapes in any orientation: the two best rigid ICP
+    fits of each shape onto the other, :func:`~torchfmap.align.prealign_rotations`, turn the
+    network's xyz input, and these maps and the unturned one are compared after ZoomOut),
     with_classical (also run the classical pipeline and keep the map closer to an isometry).
 
     Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
@@ -142,7 +145,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     """
     given = dict(descriptors=descriptors, n_descr=n_descr, descr_step=descr_step, k_init=k_init, w_desc=w_desc,
                  w_lap=w_lap, w_dcomm=w_dcomm, w_orient=w_orient, mask=mask, basis=basis, k=k, finetune_steps=finetune_steps,
-                 finetune_lr=finetune_lr, rotations=rotations, up_axis=up_axis, with_classical=with_classical,
+                 finetune_lr=finetune_lr, rotations=rotations, up_axis=up_axis, prealign=prealign,
+                 with_classical=with_classical,
                  refine=refine, k_final=k_final, step=step, zoomout_samples=zoomout_samples, icp_iters=icp_iters)
     if partial:
         check_partial_options(given, landmarks is not None)
@@ -343,6 +347,13 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     if rotations < 1 or (rotations > 1 and zoom is None):
         raise ValueError(f"rotations={rotations}: needs rotations >= 1, and rotations > 1 needs ZoomOut refinement "
                          "(the candidate orientations are compared after ZoomOut)")
+    prealign = bool(o["prealign"])
+    if prealign and cfg["input"] == "wks":
+        raise ValueError(f"option prealign applies to models that read coordinates; this one reads WKS "
+                         f"(input {cfg['input']!r}), whose maps do not depend on orientation")
+    if prealign and (zoom is None or rotations > 1):
+        raise ValueError("option prealign needs ZoomOut refinement (the candidate orientations are compared after "
+                         "ZoomOut) and replaces rotations")
     classical = resolve_options(False, {"zoomout_samples": o["zoomout_samples"]}) if o["with_classical"] else None
     k_all = max(k_eig, zoom or 0, classical_basis_size(classical) if classical else 0)
     _check_sizes(k_all, "k_final" if k_all == zoom else "k_eig", X, Y)
@@ -363,7 +374,9 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         if rotations > 1:
             axis = axis_index(cfg["up_axis"] if o["up_axis"] is None else o["up_axis"])
             candidates = _rotation_candidates(net, x, y, fx, fy, C, k, rotations, axis)
-    tick("fmap" if len(candidates) == 1 else "rotations")
+        if prealign:
+            candidates = [C] + _prealigned_candidates(net, X, Y, x, y, fx, fy, k)
+    tick("fmap" if len(candidates) == 1 else "prealign" if prealign else "rotations")
     if zoom is not None:
         bx, by = X.basis(zoom, dtype=dtype, device=device), Y.basis(zoom, dtype=dtype, device=device)
         samples = _sample_sets(X, Y, o["zoomout_samples"], device=device)
@@ -416,6 +429,25 @@ def _rotation_candidates(net, x, y, fx, fy, C, k: int, rotations: int, axis: int
             scored.append((orthogonality_error(adjoint_fmap_to_pointmap(Cr, phi_x, phi_y), phi_x, phi_y, mass_y), Cr))
     scored.sort(key=lambda sc: sc[0])
     return [C] + [Cr for _, Cr in scored[:keep]]
+
+
+def _prealigned_candidates(net, X: PreparedShape, Y: PreparedShape, x, y, fx, fy, k: int, n_fits: int = 6,
+                           keep: int = 2) -> list[torch.Tensor]:
+    """The ``keep`` best maps (by ``||C^T C - I||`` of their point maps) among those with the target's
+    xyz input turned onto the source by each of its ``n_fits`` distinct ICP fits, or the source's
+    onto the target: whichever shape the model's training orientation holds, one of them puts both
+    shapes in it. Between different poses the best fit by RMS can be upside down; a few local fits
+    hold the right one, and the map tells it."""
+    from .align import prealign_rotations
+
+    phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
+    scored = []
+    for R in prealign_rotations(Y, X, n=n_fits):
+        for cx, cy in ((fx, net.features(turn_input(y, R))), (net.features(turn_input(x, R.T)), fy)):
+            Cr = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
+            scored.append((orthogonality_error(adjoint_fmap_to_pointmap(Cr, phi_x, phi_y), phi_x, phi_y, mass_y), Cr))
+    scored.sort(key=lambda sc: sc[0])
+    return [Cr for _, Cr in scored[:keep]]
 
 
 def match_shapes(source: Any, target: Any, **options: Any) -> MatchResult:

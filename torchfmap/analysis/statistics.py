@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ..align import kabsch, kabsch_rotation
+from ..points import as_tensor, back, check_points, normalised_weights
 
 if TYPE_CHECKING:
     from ..shape import Shape
@@ -32,46 +33,6 @@ __all__ = [
     "sample_mode",
     "to_template",
 ]
-
-
-def _as_tensor(x: Any, name: str, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, bool]:
-    """``(tensor, was_numpy)``; numpy inputs become float64 tensors unless ``dtype`` says otherwise."""
-    if isinstance(x, torch.Tensor):
-        return (x if dtype is None else x.to(dtype)), False
-    try:
-        arr = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a tensor or an array of numbers") from None
-    t = torch.from_numpy(arr)
-    return (t if dtype is None else t.to(dtype)), True
-
-
-def _back(t: torch.Tensor, was_numpy: bool) -> Any:
-    return t.detach().cpu().numpy() if was_numpy else t
-
-
-def _check_points(x: torch.Tensor, name: str, batched: bool) -> None:
-    want = 3 if batched else 2
-    if x.dim() != want or x.shape[-1] != 3:
-        shape = "[B, n, 3]" if batched else "[n, 3]"
-        raise ValueError(f"{name} must have shape {shape}, got {list(x.shape)}")
-    if not x.is_floating_point():
-        raise ValueError(f"{name} must hold floating-point coordinates, got {x.dtype}")
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{name} has non-finite coordinates")
-
-
-def _weights(weights: Any, n: int, like: torch.Tensor) -> torch.Tensor:
-    """``[n]`` non-negative weights summing to 1 (uniform when ``None``)."""
-    if weights is None:
-        return torch.full((n,), 1.0 / n, dtype=like.dtype, device=like.device)
-    w, _ = _as_tensor(weights, "weights")
-    w = w.to(dtype=like.dtype, device=like.device).reshape(-1)
-    if w.shape[0] != n:
-        raise ValueError(f"weights has {w.shape[0]} entries but the shapes have {n} vertices")
-    if not torch.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
-        raise ValueError("weights must be finite, non-negative and not all zero")
-    return w / w.sum()
 
 
 def _centre(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -108,18 +69,18 @@ def procrustes(
     Returns:
         ``(R [3, 3], s [], t [3])``; apply as ``s * source @ R.T + t``.
     """
-    x, was_np = _as_tensor(source, "source")
-    y, _ = _as_tensor(target, "target")
+    x, np_dtype = as_tensor(source, "source")
+    y, _ = as_tensor(target, "target")
     y = y.to(dtype=x.dtype, device=x.device)
-    _check_points(x, "source", batched=False)
-    _check_points(y, "target", batched=False)
+    check_points(x, "source", batched=False)
+    check_points(y, "target", batched=False)
     if x.shape != y.shape:
         raise ValueError(f"source and target must have the same shape, got {list(x.shape)} and {list(y.shape)}")
-    w = _weights(weights, x.shape[0], x)
+    w = normalised_weights(weights, x.shape[0], x)
     R, t, s = kabsch(x, y, scale=True, weights=w) if scale else (*kabsch(x, y, weights=w), None)
     if s is None:
         s = torch.ones((), dtype=x.dtype, device=x.device)
-    return _back(R, was_np), _back(s, was_np), _back(t, was_np)
+    return back(R, np_dtype), back(s, np_dtype), back(t, np_dtype)
 
 
 def generalized_procrustes(
@@ -158,13 +119,13 @@ def generalized_procrustes(
     Returns:
         ``(aligned [B, n, 3], mean [n, 3])``, same kind, dtype and device as ``verts``.
     """
-    x, was_np = _as_tensor(verts, "verts")
-    _check_points(x, "verts", batched=True)
+    x, np_dtype = as_tensor(verts, "verts")
+    check_points(x, "verts", batched=True)
     if x.shape[0] < 2:
         raise ValueError(f"generalized_procrustes needs at least 2 shapes, got {x.shape[0]}")
     if max_iter < 1 or not tol > 0:
         raise ValueError(f"max_iter must be at least 1 and tol positive, got {max_iter} and {tol}")
-    w = _weights(weights, x.shape[1], x)
+    w = normalised_weights(weights, x.shape[1], x[0])
     x = _centre(x, w)
     size = _size(x, w)
     if (size <= torch.finfo(x.dtype).eps * x.abs().amax((-2, -1)).clamp_min(1)).any():
@@ -186,7 +147,7 @@ def generalized_procrustes(
         mean = new
         if change < tol:
             break
-    return _back(aligned, was_np), _back(mean, was_np)
+    return back(aligned, np_dtype), back(mean, np_dtype)
 
 
 def pca(aligned: Any, k: int, *, weights: Any = None) -> tuple[Any, Any, Any]:
@@ -205,12 +166,12 @@ def pca(aligned: Any, k: int, *, weights: Any = None) -> tuple[Any, Any, Any]:
     Returns:
         ``(mean [n, 3], modes [k, n, 3], variances [k])``, variances descending (units of ``aligned`` squared).
     """
-    x, was_np = _as_tensor(aligned, "aligned")
-    _check_points(x, "aligned", batched=True)
+    x, np_dtype = as_tensor(aligned, "aligned")
+    check_points(x, "aligned", batched=True)
     B, n, _ = x.shape
     if not 1 <= k <= B - 1:
         raise ValueError(f"k must be between 1 and B - 1 = {B - 1} for {B} shapes, got {k}")
-    w = _weights(weights, n, x)
+    w = normalised_weights(weights, n, x[0])
     mean = x.mean(0)
     data = ((x - mean) * w.sqrt()[:, None]).reshape(B, 3 * n)
     # Economy SVD of the B × 3n data matrix: cheap for a few hundred shapes of any size.
@@ -222,25 +183,25 @@ def pca(aligned: Any, k: int, *, weights: Any = None) -> tuple[Any, Any, Any]:
     sign = torch.gather(flat, 1, flat.abs().argmax(1, keepdim=True)).sign()
     modes = modes * torch.where(sign == 0, torch.ones_like(sign), sign)[:, :, None]
     variances = S[:k].square() / (B - 1)
-    return _back(mean, was_np), _back(modes, was_np), _back(variances, was_np)
+    return back(mean, np_dtype), back(modes, np_dtype), back(variances, np_dtype)
 
 
 def pca_coefficients(shapes: Any, mean: Any, modes: Any, *, weights: Any = None) -> Any:
     """Coordinates ``[B, k]`` of aligned shapes ``[B, n, 3]`` (or one ``[n, 3]`` → ``[k]``) along
     ``modes`` ``[k, n, 3]`` about ``mean`` ``[n, 3]`` (weighted inner product of :func:`pca`);
     divide by ``√variances`` for standard deviations."""
-    x, was_np = _as_tensor(shapes, "shapes")
-    m, _ = _as_tensor(mean, "mean")
-    u, _ = _as_tensor(modes, "modes")
+    x, np_dtype = as_tensor(shapes, "shapes")
+    m, _ = as_tensor(mean, "mean")
+    u, _ = as_tensor(modes, "modes")
     m, u = m.to(dtype=x.dtype, device=x.device), u.to(dtype=x.dtype, device=x.device)
     single = x.dim() == 2
     x = x[None] if single else x
-    _check_points(x, "shapes", batched=True)
+    check_points(x, "shapes", batched=True)
     if m.shape != x.shape[1:] or u.dim() != 3 or u.shape[1:] != x.shape[1:]:
         raise ValueError(f"mean {list(m.shape)} and modes {list(u.shape)} do not fit shapes {list(x.shape)}")
-    w = _weights(weights, x.shape[1], x)
+    w = normalised_weights(weights, x.shape[1], x[0])
     coef = torch.einsum("bnd,knd,n->bk", x - m, u, w)
-    return _back(coef[0] if single else coef, was_np)
+    return back(coef[0] if single else coef, np_dtype)
 
 
 def sample_mode(mean: Any, modes: Any, variances: Any, mode: int, sigmas: Sequence[float] | Any) -> Any:
@@ -251,9 +212,9 @@ def sample_mode(mean: Any, modes: Any, variances: Any, mode: int, sigmas: Sequen
         mode: which mode, ``0 ≤ mode < k``.
         sigmas: ``[S]`` positions along the mode, in standard deviations (e.g. ``(-2, 0, 2)``).
     """
-    m, was_np = _as_tensor(mean, "mean")
-    u, _ = _as_tensor(modes, "modes")
-    var, _ = _as_tensor(variances, "variances")
+    m, np_dtype = as_tensor(mean, "mean")
+    u, _ = as_tensor(modes, "modes")
+    var, _ = as_tensor(variances, "variances")
     u, var = u.to(dtype=m.dtype, device=m.device), var.to(dtype=m.dtype, device=m.device).reshape(-1)
     if u.dim() != 3 or u.shape[1:] != m.shape or var.shape[0] != u.shape[0]:
         raise ValueError(f"mean {list(m.shape)}, modes {list(u.shape)} and variances {list(var.shape)} do not fit")
@@ -264,7 +225,7 @@ def sample_mode(mean: Any, modes: Any, variances: Any, mode: int, sigmas: Sequen
     s = torch.as_tensor(np.asarray(sigmas, dtype=np.float64) if not isinstance(sigmas, torch.Tensor) else sigmas)
     s = s.to(dtype=m.dtype, device=m.device).reshape(-1)
     out = m[None] + (s * var[mode].sqrt())[:, None, None] * u[mode][None]
-    return _back(out, was_np)
+    return back(out, np_dtype)
 
 
 def to_template(verts: Sequence[Any], p2p_t2i: Sequence[Any], template: Shape | None = None) -> np.ndarray:
@@ -369,9 +330,9 @@ def render_modes(
 
     from ..viz import _draw_mesh, _save, _view_rotation
 
-    m = np.asarray(_back(*_as_tensor(mean, "mean")), dtype=np.float64)
-    u = np.asarray(_back(*_as_tensor(modes, "modes")), dtype=np.float64)
-    var = np.asarray(_back(*_as_tensor(variances, "variances")), dtype=np.float64).reshape(-1)
+    m = np.asarray(back(*as_tensor(mean, "mean")), dtype=np.float64)
+    u = np.asarray(back(*as_tensor(modes, "modes")), dtype=np.float64)
+    var = np.asarray(back(*as_tensor(variances, "variances")), dtype=np.float64).reshape(-1)
     faces = np.asarray(faces, dtype=np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3 or faces.min(initial=0) < 0 or faces.max(initial=-1) >= m.shape[0]:
         raise ValueError(f"faces must be [m, 3] indices into the {m.shape[0]} vertices of the mean")
