@@ -36,6 +36,16 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "bf16": ("bf16 mixed precision for the network", ["trainer.precision=bf16-mixed"]),
     "shapes40": ("train on 40 shapes, 000-039", ["data.train={start: 0, stop: 40, format: 'tr_reg_{:03d}'}"]),
     "xyz": ("xyz input with random rotations about the up axis (instead of WKS)", ["data.input=xyz"]),
+    "lap1e-3": ("Laplacian commutativity loss, w_lap = 1e-3 (instead of 0)", ["model.w_lap=1e-3"]),
+    "lap1e-2": ("Laplacian commutativity loss, w_lap = 1e-2", ["model.w_lap=1e-2"]),
+    "lap1e-1": ("Laplacian commutativity loss, w_lap = 1e-1", ["model.w_lap=1e-1"]),
+    "lapres1e-1": ("Laplacian loss in the resolvent form (dimensionless), w_lap = 0.1",
+                   ["model.w_lap=0.1", "model.lap_mask=resolvent"]),
+    "lapres1": ("Laplacian loss in the resolvent form, w_lap = 1", ["model.w_lap=1", "model.lap_mask=resolvent"]),
+    "orth0": ("no orthogonality loss (w_orth = 0 instead of 1)", ["model.w_orth=0"]),
+    "orth0.1": ("orthogonality weight 0.1", ["model.w_orth=0.1"]),
+    "nobij": ("no bijectivity loss (w_bij = 0 instead of 1)", ["model.w_bij=0"]),
+    "nocouple": ("no coupling loss (w_couple = 0 instead of 1)", ["model.w_couple=0"]),
 }
 
 

@@ -219,6 +219,26 @@ def test_gradcheck_laplacian_commutativity(ky, kx):
     ex = torch.rand(2, 6, generator=g, dtype=f64).cumsum(-1).requires_grad_()
     ey = torch.rand(2, 6, generator=g, dtype=f64).cumsum(-1).requires_grad_()
     assert gradcheck(L.laplacian_commutativity_loss, (C, ex, ey))
+    assert gradcheck(lambda *a: L.laplacian_commutativity_loss(*a, mask="resolvent"), (C, ex, ey))
+
+
+def test_resolvent_laplacian_loss_is_scale_free_and_vanishes_on_isometries():
+    """The resolvent form reads eigenvalues normalised by the largest: scaling both spectra (a change
+    of area units) leaves it unchanged, and the identity between equal spectra costs nothing."""
+    g = gen(22)
+    C = rand(2, 6, 6, g=g)
+    ex = torch.rand(2, 6, generator=g, dtype=f64).cumsum(-1)
+    ey = torch.rand(2, 6, generator=g, dtype=f64).cumsum(-1)
+    res = L.laplacian_commutativity_loss(C, ex, ey, mask="resolvent", reduction="none")
+    assert torch.allclose(res, L.laplacian_commutativity_loss(C, 1e3 * ex, 1e3 * ey, mask="resolvent",
+                                                              reduction="none"), rtol=1e-12)
+    assert torch.allclose(L.laplacian_commutativity_loss(C, 1e3 * ex, 1e3 * ey, reduction="none"),
+                          1e6 * L.laplacian_commutativity_loss(C, ex, ey, reduction="none"), rtol=1e-12)
+    eye = torch.eye(6, dtype=f64).expand(2, 6, 6)
+    assert float(L.laplacian_commutativity_loss(eye, ex, ex, mask="resolvent")) < 1e-24
+    assert float(res.min()) > 0
+    with pytest.raises(ValueError, match="unknown mask"):
+        L.laplacian_commutativity_loss(C, ex, ey, mask="ratio")
 
 
 @pytest.mark.parametrize("both", [True, False])

@@ -238,7 +238,10 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help="use a learned model instead of the classical pipeline: 'pretrained' (shipped, WKS input), "
                         "'faust_r_xyz' (shipped, xyz input) or a checkpoint from train.py")
     g.add_argument("--finetune-steps", type=int, metavar="N",
-                   help=f"per-pair test-time fine-tuning steps of the unsupervised loss (default {MODEL_DEFAULTS['finetune_steps']})")
+                   help="test-time adaptation: at most N fine-tuning steps of the unsupervised loss on this pair, "
+                        "keeping the weights whose maps are closest to area-preserving bijections and stopping after 5 "
+                        "steps without progress; the original map is kept when it scores better after ZoomOut "
+                        f"(default {MODEL_DEFAULTS['finetune_steps']}: none; 30 is a good value)")
     g.add_argument("--rotations", type=int, metavar="N",
                    help="test-time search over N orientations of each shape about the model's up axis, the candidates "
                         "compared by ||C^T C - I|| after ZoomOut (default 1: none; for xyz-input models such as "

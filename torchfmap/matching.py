@@ -22,7 +22,6 @@ Options that do not apply to the chosen path are refused, never dropped.
 """
 from __future__ import annotations
 
-import copy
 import math
 import os
 from dataclasses import dataclass, field
@@ -63,8 +62,9 @@ class MatchResult:
         fmap_t2s: ``C`` ``[k, k]`` (float, on the CPU): spectral coefficients of a function on the
             target (in the target's unit-area eigenbasis) to those of its pull-back on the source,
             ``a_source = C a_target``; it is ``Φ_s⁺ Π Φ_t`` of the point map after refinement.
-        method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept);
-            ``"partial"`` or ``"partial-model"`` with ``partial=True``.
+        method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept;
+            ``"adapted"`` when test-time fine-tuning gave the kept map); ``"partial"`` or
+            ``"partial-model"`` with ``partial=True``.
         timings: seconds per stage.
         scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared.
         membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
@@ -105,12 +105,16 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     defaults in :data:`CLASSICAL_DEFAULTS`.
 
     Model options (refused without one): k (map size, default the model's), finetune_steps,
-    finetune_lr (per-pair Adam steps of the unsupervised loss, on a copy; lr default 1e-3),
+    finetune_lr (test-time adaptation, :func:`~torchfmap.adaptation.adapt`: at most this many
+    Adam steps of the unsupervised loss on a copy, lr default 1e-3, keeping the weights whose maps
+    score best without ground truth; the adapted map then competes with the original one after
+    ZoomOut, so adaptation never replaces a map it scores worse),
     rotations (test-time search over ``rotations`` orientations of each shape about ``up_axis``,
     for models that read coordinates; default axis: the one the model was trained with),
-    prealign (for models that read coordinates, shapes in any orientation: the two best rigid ICP
-    fits of each shape onto the other, :func:`~torchfmap.align.prealign_rotations`, turn the
-    network's xyz input, and these maps and the unturned one are compared after ZoomOut),
+    prealign (for models that read coordinates, shapes in any orientation: the six best rigid ICP
+    fits of the target onto the source (:func:`~torchfmap.align.prealign_rotations`), and their
+    inverses for the source, turn the network's xyz input; the two maps that score best, and the
+    unturned one, are compared after ZoomOut),
     with_classical (also run the classical pipeline and keep the map closer to an isometry).
 
     Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
@@ -363,32 +367,47 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     dtype, device = param.dtype, param.device
     x, y = (network_side(s, cfg["input"], cfg["n_wks"], k_eig, dtype=dtype, device=device) for s in (X, Y))
     tick("operators")
+    adapted = None
     if o["finetune_steps"] > 0:
-        net = _finetuned(net, x, y, int(o["finetune_steps"]), o["finetune_lr"])
+        from .adaptation import adapt
+
+        adapted = adapt(net, x, y, int(o["finetune_steps"]), lr=o["finetune_lr"], k=k)
         tick("finetune")
     with torch.no_grad():
         fx, fy = net.features(x), net.features(y)
         tick("features")
         C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
         candidates = [C]
+        if adapted is not None and adapted.improved:
+            # The adapted map is one more candidate: the selection below keeps the original map
+            # when adaptation made it worse by the same ground-truth-free score.
+            candidates.append(adapted.net.fmaps(adapted.net.features(x), adapted.net.features(y), x, y, k=k,
+                                                both=False)[0])
         if rotations > 1:
             axis = axis_index(cfg["up_axis"] if o["up_axis"] is None else o["up_axis"])
-            candidates = _rotation_candidates(net, x, y, fx, fy, C, k, rotations, axis)
+            candidates += _rotation_candidates(net, x, y, fx, fy, k, rotations, axis)
         if prealign:
-            candidates = [C] + _prealigned_candidates(net, X, Y, x, y, fx, fy, k)
-    tick("fmap" if len(candidates) == 1 else "prealign" if prealign else "rotations")
+            candidates += _prealigned_candidates(net, X, Y, x, y, fx, fy, k)
+    tick("prealign" if prealign else "rotations" if rotations > 1 else "fmap")
     if zoom is not None:
         bx, by = X.basis(zoom, dtype=dtype, device=device), Y.basis(zoom, dtype=dtype, device=device)
         samples = _sample_sets(X, Y, o["zoomout_samples"], device=device)
         held = None if lm is None else (torch.as_tensor(lm[1], device=device), torch.as_tensor(lm[0], device=device))
         refined = [zoomout(c, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
                            landmarks=held, return_p2p=True) for c in candidates]
-        best = 0 if len(refined) == 1 else select_pointmap([p for _, p in refined], bx.evecs, by.evecs, by.mass)[0]
-        C, p2p = refined[best]
+        p2ps, phi_x, phi_y, mass_y = [p for _, p in refined], bx.evecs, by.evecs, by.mass
     else:
-        p2p = adjoint_fmap_to_pointmap(C, x["evecs"][0, :, :k], y["evecs"][0, :, :k])
+        phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
+        refined = [(c, adjoint_fmap_to_pointmap(c, phi_x, phi_y)) for c in candidates]
+        p2ps = [p for _, p in refined]
+    best, scores = (0, []) if len(refined) == 1 else select_pointmap(p2ps, phi_x, phi_y, mass_y)
+    C, p2p = refined[best]
     tick("refine" if zoom is not None else "pointmap")
-    result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "model", tick.timings)
+    with_adapted = adapted is not None and adapted.improved
+    result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "adapted" if with_adapted and best == 1 else "model",
+                         tick.timings)
+    if with_adapted:
+        result.scores = {"model": scores[0], "adapted": scores[1]}
     if classical is not None:
         C_c, p2p_c = _classical(X, Y, classical, tick, lm)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
@@ -401,23 +420,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     return result
 
 
-def _finetuned(net: torch.nn.Module, x: dict, y: dict, steps: int, lr: float | None) -> torch.nn.Module:
-    """A copy of ``net`` after ``steps`` Adam steps of its unsupervised loss on this pair."""
-    net = copy.deepcopy(net)
-    net.train()
-    opt = torch.optim.Adam(net.parameters(), lr=float(lr if lr is not None else 1e-3))
-    for _ in range(steps):
-        loss, _ = net.compute_loss({"x": x, "y": y})
-        if not torch.isfinite(loss):
-            break
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return net.eval()
-
-
-def _rotation_candidates(net, x, y, fx, fy, C, k: int, rotations: int, axis: int, keep: int = 2) -> list[torch.Tensor]:
-    """The unrotated ``C`` and the ``keep`` best-scoring maps with one shape rotated."""
+def _rotation_candidates(net, x, y, fx, fy, k: int, rotations: int, axis: int, keep: int = 2) -> list[torch.Tensor]:
+    """The ``keep`` best-scoring maps with one shape rotated (the unrotated ``C`` is the caller's)."""
     phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
     scored = []
     for which in ("x", "y"):
@@ -428,7 +432,7 @@ def _rotation_candidates(net, x, y, fx, fy, C, k: int, rotations: int, axis: int
             Cr = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
             scored.append((orthogonality_error(adjoint_fmap_to_pointmap(Cr, phi_x, phi_y), phi_x, phi_y, mass_y), Cr))
     scored.sort(key=lambda sc: sc[0])
-    return [C] + [Cr for _, Cr in scored[:keep]]
+    return [Cr for _, Cr in scored[:keep]]
 
 
 def _prealigned_candidates(net, X: PreparedShape, Y: PreparedShape, x, y, fx, fy, k: int, n_fits: int = 6,

@@ -60,7 +60,8 @@ class FMapNet(torch.nn.Module):
             n_layers (MLP), out_channels: feature size.
         k: size of the functional maps (first ``k`` eigenfunctions, ``k ≤ k_eig``).
         lam, mask: regularisation weight and mask of the closed-form map.
-        w_bij, w_orth, w_lap, w_couple: loss weights (0 skips a term).
+        w_bij, w_orth, w_lap, w_couple: loss weights (0 skips a term); lap_mask: the form of the
+            Laplacian term, ``"difference"`` (``‖CΛ − ΛC‖²``) or ``"resolvent"`` (dimensionless).
         tau: temperature of the soft maps; n_soft: vertices sampled per shape for the coupling
             term (``None``/0: all); soft_chunk: rows per chunk of the soft map.
         up_axis: the data's up axis (``"x"``, ``"y"``, ``"z"``): the axis about which test-time
@@ -71,14 +72,16 @@ class FMapNet(torch.nn.Module):
                  width: int = 128, n_blocks: int = 4, out_channels: int = 256, dropout: bool = False, n_layers: int = 3,
                  k: int = 50, lam: float = 1e-3, mask: str = "resolvent", w_bij: float = 1.0, w_orth: float = 1.0,
                  w_lap: float = 0.0, w_couple: float = 1.0, tau: float = 0.07, n_soft: int | None = None,
-                 soft_chunk: int = 2048, up_axis: str = "z") -> None:
+                 soft_chunk: int = 2048, up_axis: str = "z", lap_mask: str = "difference") -> None:
         super().__init__()
         if k > k_eig:
             raise ValueError(f"k={k} functional-map size exceeds k_eig={k_eig} eigenpairs")
         self.config = dict(input=input, n_wks=int(n_wks), k_eig=int(k_eig), k=int(k), lam=float(lam), mask=mask,
                            tau=float(tau), n_soft=n_soft, soft_chunk=int(soft_chunk), up_axis=up_axis)
         self.net = build_network(network, input_channels(input, n_wks), out_channels, width, n_blocks, dropout, n_layers)
-        self.loss_fn = FMapLoss(w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple)
+        if lap_mask not in ("difference", "resolvent"):
+            raise ValueError(f"unknown lap_mask {lap_mask!r} (expected 'difference' or 'resolvent')")
+        self.loss_fn = FMapLoss(w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, lap_mask=lap_mask)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "FMapNet":

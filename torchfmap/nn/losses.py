@@ -33,17 +33,25 @@ def orthogonality_loss(C: torch.Tensor, reduction: str = "mean") -> torch.Tensor
     return _reduce(_sqnorm(C.transpose(-1, -2) @ C - eye), reduction)
 
 
-def laplacian_commutativity_loss(C: torch.Tensor, evals_x: torch.Tensor, evals_y: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
-    """``‖C Λ_x − Λ_y C‖²`` for ``C`` ``[B, k_y, k_x]`` with ``Λ_x`` of size ``k_x`` and ``Λ_y`` of size
-    ``k_y`` (each side its own eigenvalues, so rectangular maps are handled correctly); zero for isometries.
+def laplacian_commutativity_loss(C: torch.Tensor, evals_x: torch.Tensor, evals_y: torch.Tensor, reduction: str = "mean",
+                                 mask: str = "difference") -> torch.Tensor:
+    """``Σ_ij D_ij C_ij²`` for ``C`` ``[B, k_y, k_x]``, each side with its own eigenvalues (so
+    rectangular maps are handled correctly); zero for isometries.
+
+    ``mask="difference"``: ``D_ij = (λ^y_i − λ^x_j)²``, exactly ``‖C Λ_x − Λ_y C‖²``, in units
+    1/area² (about 10⁶ times the other losses at k = 128 on unit-area shapes, so its weight must
+    be small). ``mask="resolvent"``: the resolvent mask of Ren et al. 2019 on eigenvalues normalised
+    by the largest (:func:`torchfmap.fmap.solve.laplacian_mask`): dimensionless, in ``[0, 2]``, the
+    penalty the regularised solve itself uses.
 
     Args:
         evals_x: ``[B, ≥k_x]``, evals_y: ``[B, ≥k_y]`` (units 1/area: normalise shapes to unit area
             to make weights comparable).
     """
+    from ..fmap.solve import laplacian_mask
+
     ky, kx = C.shape[-2:]
-    diff = evals_x[..., None, :kx] - evals_y[..., :ky, None]
-    return _reduce(_sqnorm(C * diff), reduction)
+    return _reduce(((C**2) * laplacian_mask(evals_x[..., :kx], evals_y[..., :ky], mask)).flatten(-2).sum(-1), reduction)
 
 
 def bijectivity_loss(C_xy: torch.Tensor, C_yx: torch.Tensor, reduction: str = "mean", both: bool = True) -> torch.Tensor:
@@ -79,13 +87,16 @@ def dirichlet_loss(pulled: torch.Tensor, stiffness_y: torch.Tensor, reduction: s
 class FMapLoss(torch.nn.Module):
     """Weighted sum of the unsupervised losses; returns ``(total, {name: value})``.
 
-    Weights of zero skip a term. Expected keyword inputs: ``C_xy``, ``C_yx``, ``evals_x``,
+    Weights of zero skip a term; ``lap_mask``: the form of the Laplacian term
+    (:func:`laplacian_commutativity_loss`). Expected keyword inputs: ``C_xy``, ``C_yx``, ``evals_x``,
     ``evals_y`` and, for coupling, ``C_soft_xy`` / ``C_soft_yx``.
     """
 
-    def __init__(self, w_bij: float = 1.0, w_orth: float = 1.0, w_lap: float = 0.0, w_couple: float = 1.0):
+    def __init__(self, w_bij: float = 1.0, w_orth: float = 1.0, w_lap: float = 0.0, w_couple: float = 1.0,
+                 lap_mask: str = "difference"):
         super().__init__()
         self.weights = {"bij": w_bij, "orth": w_orth, "lap": w_lap, "couple": w_couple}
+        self.lap_mask = lap_mask
 
     def forward(self, C_xy, C_yx, evals_x=None, evals_y=None, C_soft_xy=None, C_soft_yx=None):
         terms: dict[str, torch.Tensor] = {}
@@ -95,7 +106,8 @@ class FMapLoss(torch.nn.Module):
         if w["orth"]:
             terms["orth"] = orthogonality_loss(C_xy) + orthogonality_loss(C_yx)
         if w["lap"]:
-            terms["lap"] = laplacian_commutativity_loss(C_xy, evals_x, evals_y) + laplacian_commutativity_loss(C_yx, evals_y, evals_x)
+            terms["lap"] = (laplacian_commutativity_loss(C_xy, evals_x, evals_y, mask=self.lap_mask)
+                            + laplacian_commutativity_loss(C_yx, evals_y, evals_x, mask=self.lap_mask))
         if w["couple"] and C_soft_xy is not None:
             terms["couple"] = coupling_loss(C_xy, C_soft_xy) + (coupling_loss(C_yx, C_soft_yx) if C_soft_yx is not None else 0.0)
         total = sum((w[k] * v for k, v in terms.items()), C_xy.new_zeros(()))

@@ -29,7 +29,7 @@ class FMapModule(FMapNet, L.LightningModule):
 
     Args:
         input, n_wks, k_eig, network, width, n_blocks, out_channels, dropout, n_layers, k, lam,
-            mask, w_bij, w_orth, w_lap, w_couple, tau, n_soft, soft_chunk, up_axis: the model
+            mask, w_bij, w_orth, w_lap, w_couple, tau, n_soft, soft_chunk, up_axis, lap_mask: the model
             (see :class:`~torchfmap.nn.FMapNet`).
         lr, weight_decay: Adam; scheduler: ``"cosine"`` (to ``lr · lr_min_factor`` at the last
             step), ``"step"`` (× ``gamma`` every ``step_size`` steps) or ``"none"``.
@@ -63,13 +63,14 @@ class FMapModule(FMapNet, L.LightningModule):
         step_size: int = 1000,
         gamma: float = 0.5,
         up_axis: str = "z",
+        lap_mask: str = "difference",
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
         super().__init__(input=input, n_wks=n_wks, k_eig=k_eig, network=network, width=width, n_blocks=n_blocks,
                          out_channels=out_channels, dropout=dropout, n_layers=n_layers, k=k, lam=lam, mask=mask,
                          w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, tau=tau, n_soft=n_soft,
-                         soft_chunk=soft_chunk, up_axis=up_axis)
+                         soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0

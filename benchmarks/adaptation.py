@@ -1,0 +1,108 @@
+#!/usr/bin/env python
+"""Test-time adaptation: the shipped model with and without per-pair fine-tuning, on sets it did and
+did not train for.
+
+    python benchmarks/adaptation.py [--steps 30] [--every 47] [--limit 8] [--sets faust,pointcloud,synthetic]
+        [--model pretrained] [--out runs/bench/adaptation.jsonl]
+
+Sets: ``faust``: every ``--every``-th of the 380 ordered FAUST_r test pairs of 080–099 (``--limit``
+of them); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r vertices; the
+model was trained on meshes); ``synthetic``: consecutive pairs of 12 generated bodies
+(``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
+``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps)`` (ZoomOut to 200 both
+ways); errors are exact geodesic errors on the target ×100. Records are appended to ``--out``
+so an interrupted run resumes.
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import json
+import sys
+import time
+import warnings
+
+import numpy as np
+from _results import FAUST_R, load_results
+
+import torchfmap as tfm
+from torchfmap.data import pairs as all_pairs
+from torchfmap.data import read_vts, shape_family
+from torchfmap.eval import geodesic_error
+from torchfmap.shape import ShapeWarning
+
+
+def cases(sets: list[str], data, every: int, limit: int):
+    """``(set, name, source, target, corr_source, corr_target)`` for every pair to run."""
+    faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in range(80, 100)])][::every][:limit]
+    for kind in [s for s in sets if s in ("faust", "pointcloud")]:
+        if data is None:
+            print(f"no FAUST_r at {FAUST_R}: set {kind} skipped", file=sys.stderr)
+            continue
+        for a, b in faust:
+            sa, sb = (tfm.load_shape(data / "off" / f"{n}.off") for n in (a, b))
+            if kind == "pointcloud":
+                sa, sb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
+            ca, cb = (read_vts(data / "corres" / f"{n}.vts", s.n_verts) for n, s in ((a, sa), (b, sb)))
+            yield kind, f"{a}->{b}", sa, sb, ca, cb
+    if "synthetic" in sets:
+        bodies = shape_family(12, seed=3)
+        ids = np.arange(bodies[0].n_verts)
+        for i in range(0, 12, 2):
+            yield "synthetic", f"{bodies[i].name}->{bodies[i + 1].name}", bodies[i], bodies[i + 1], ids, ids
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=str(FAUST_R))
+    ap.add_argument("--model", default="pretrained")
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--every", type=int, default=47)
+    ap.add_argument("--limit", type=int, default=8)
+    ap.add_argument("--sets", default="faust,pointcloud,synthetic")
+    ap.add_argument("--out", default="runs/bench/adaptation.jsonl")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore", ShapeWarning)  # the point clouds' one duplicate point is merged
+    data = FAUST_R.__class__(args.data)
+    data = data if data.exists() else None
+    key = lambda r: (r["set"], r["pair"], r["steps"])  # noqa: E731
+    done = load_results(args.out, key)
+    model = tfm.load_model(args.model)
+    with open(args.out, "a") as out:
+        for kind, name, sa, sb, ca, cb in cases(args.sets.split(","), data, args.every, args.limit):
+            for steps in (0, args.steps):
+                if (kind, name, steps) in done:
+                    continue
+                t0 = time.perf_counter()
+                res = tfm.match(sa, sb, model=model, finetune_steps=steps or None)
+                sec = time.perf_counter() - t0
+                err = 100 * float(geodesic_error(sb, res.p2p_s2t, ca, cb).mean())
+                rec = dict(set=kind, pair=name, steps=steps, error=err, method=res.method, scores=res.scores, s=sec)
+                done[key(rec)] = rec
+                out.write(json.dumps(rec) + "\n")
+                out.flush()
+                print(f"  {kind:10s} {name:28s} steps {steps:3d}: {err:6.2f}  ({res.method}, {sec:.0f} s)", flush=True)
+    print(f"\n| set | pairs | without | with {args.steps} steps | worst pair without → with | "
+          "pairs better / worse (by > 0.05) | adapted map kept | s / pair with |")
+    print("|---|---|---|---|---|---|---|---|")
+    for kind in args.sets.split(","):
+        names = sorted({r["pair"] for r in done.values() if r["set"] == kind and r["steps"] == 0
+                        and (kind, r["pair"], args.steps) in done})
+        if not names:
+            continue
+        e0 = np.array([done[(kind, n, 0)]["error"] for n in names])
+        e1 = np.array([done[(kind, n, args.steps)]["error"] for n in names])
+        kept = sum(done[(kind, n, args.steps)]["method"] == "adapted" for n in names)
+        sec = np.mean([done[(kind, n, args.steps)]["s"] for n in names])
+        w = int(np.argmax(e0))
+        print(f"| {kind} | {len(names)} | {e0.mean():.2f} | {e1.mean():.2f} | {e0[w]:.2f} → {e1[w]:.2f} "
+              f"({names[w]}) | {(e1 < e0 - 0.05).sum()} / {(e1 > e0 + 0.05).sum()} | {kept} | {sec:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
