@@ -45,7 +45,8 @@ def side(shape, k=30):
     b = p.basis(k)
     hks = p.descriptors("hks", n_descr=16, step=1, k=k).float()
     hks = hks / hks.norm(dim=0, keepdim=True) * hks.shape[0] ** 0.5
-    feat = torch.cat([torch.tensor(np.hstack([p.verts, vertex_normals(p.verts, p.faces)]), dtype=torch.float32), hks], 1)
+    xyz_n = torch.tensor(np.hstack([p.verts, vertex_normals(p.verts, p.faces)]), dtype=torch.float32)
+    feat = torch.cat([xyz_n, hks], 1)
     return dict(feat=feat[None], evecs=b.evecs.float()[None], evals=b.evals.float()[None], mass=b.mass.float()[None])
 
 

@@ -41,8 +41,8 @@ def side(shape, k=30):
 def loss_and_map(net, x, y):
     """Unsupervised loss of the pair, and C_xy [1, k, k] from the regularised solve."""
     fx, fy = net(x["feat"]), net(y["feat"])
-    C_xy, C_yx = F.regularized_fmap_pair(F.spectral_projection(fx, x["evecs"], x["mass"]),
-                                         F.spectral_projection(fy, y["evecs"], y["mass"]), x["evals"], y["evals"], lam=1e-3)
+    ax, ay = F.spectral_projection(fx, x["evecs"], x["mass"]), F.spectral_projection(fy, y["evecs"], y["mass"])
+    C_xy, C_yx = F.regularized_fmap_pair(ax, ay, x["evals"], y["evals"], lam=1e-3)
     soft_xy = F.soft_fmap(fy, fx, x["evecs"], y["evecs"], y["mass"])  # the soft point map's functional map
     soft_yx = F.soft_fmap(fx, fy, y["evecs"], x["evecs"], x["mass"])
     loss = (losses.orthogonality_loss(C_xy) + losses.orthogonality_loss(C_yx) + losses.bijectivity_loss(C_xy, C_yx)
