@@ -68,6 +68,28 @@ def test_datamodule_items_and_cache(tmp_cache):
     assert v["y"]["corr"].shape == v["x"]["corr"].shape and v["x"]["corr"].shape[0] <= 200
 
 
+def test_discretizations_add_remeshed_and_point_cloud_training_shapes(tmp_cache):
+    """Each training shape also comes decimated and as a point cloud (the robust Laplacian);
+    validation stays on the meshes as given, and a training step runs on a point-cloud pair."""
+    dm = smoke_datamodule(discretizations=["decimate", "pointcloud"])
+    dm.prepare_data()
+    dm.setup("fit")
+    originals = [n for n in dm.train_names if "~" not in n]
+    assert len(originals) == 4 and len(dm.train_names) == 12
+    assert not any("~" in n for n in dm.val_names)
+    dec, cloud = dm.store[f"{originals[0]}~decimate"], dm.store[f"{originals[0]}~pointcloud"]
+    full = dm.store[originals[0]]
+    assert dec["verts"].shape[0] < 0.8 * full["verts"].shape[0] and dec["faces"] is not None
+    assert cloud["faces"] is None and cloud["verts"].shape[0] <= full["verts"].shape[0]
+    assert abs(float(cloud["mass"].double().sum()) - 1.0) < 0.1  # normalised (by its own area estimate, within 4 %)
+    pair = next(i for i, (a, b) in enumerate(dm.train_dataset().pairs) if a.endswith("~pointcloud"))
+    m = FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8)
+    loss, _ = m.compute_loss(collate_pair([dm.train_dataset()[pair]]))
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="unknown discretization"):
+        smoke_datamodule(discretizations=["voxels"])
+
+
 def test_random_rotation_is_a_rotation():
     for mode in ("up", "so3"):
         R = random_rotation(mode, up_axis=1)

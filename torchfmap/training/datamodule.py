@@ -38,6 +38,7 @@ from ..cache import cache_dir
 from ..data.datasets import ShapeDataset, faust_split, names_in_range
 from ..features import axis_index, batch_side, input_channels, input_features, random_rotation
 from ..prepared import PreparedShape
+from ..shape import load_shape
 
 __all__ = ["PairDataModule", "PairDataset", "collate_pair", "prepare_shape", "synthetic_dataset_root", "resolve_names"]
 
@@ -47,7 +48,6 @@ def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | Non
     """Compute and cache everything training needs for the shape file ``path`` (idempotent):
     ``k_eig`` eigenpairs, the gradient operators and (if ``n_wks``) the WKS input, of the
     normalised shape (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
-    from ..shape import load_shape
 
     shape = PreparedShape(load_shape(path), cache_dir=directory)
     with warnings.catch_warnings():
@@ -71,7 +71,6 @@ def _prepare_star(args: tuple) -> str:
 
 def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None, progress: bool = True) -> None:
     """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1)."""
-    from ..shape import load_shape
     from tqdm.auto import tqdm
 
     todo = [p for p in paths
@@ -103,6 +102,31 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
                 else:
                     os.environ[v] = val
     bar.close()
+
+
+#: Discretisations a training shape can also be given in (``data.discretizations``): what scans,
+#: remeshers and point clouds change while the surface stays the same.
+DISCRETIZATIONS = ("decimate", "subdivide", "decimate+subdivide", "pointcloud")
+
+
+def discretization_file(path: str | os.PathLike, kind: str) -> Path:
+    """The shape file ``path`` in another discretisation (one of :data:`DISCRETIZATIONS`: quadric
+    decimation to half the faces, midpoint subdivision, both, or the vertices alone as a point
+    cloud), generated once into ``cache_dir()/discretizations`` (keyed by the file's content,
+    written atomically) and reused."""
+    from ..data.remesh import remesh
+    from ..shape import Shape, save_shape
+
+    if kind not in DISCRETIZATIONS:
+        raise ValueError(f"unknown discretization {kind!r} (expected one of {', '.join(DISCRETIZATIONS)})")
+    path = Path(path)
+    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+    out = cache_dir() / "discretizations" / f"{path.stem}-{digest}-{kind.replace('+', '_')}.ply"
+    if not out.exists():
+        shape = load_shape(path)
+        new = Shape(shape.verts, None, name=shape.name) if kind == "pointcloud" else remesh(shape, kind)
+        save_shape(new, out)
+    return out
 
 
 # ---------------------------------------------------------------------------------- the datasets
@@ -255,6 +279,10 @@ class PairDataModule(L.LightningDataModule):
         val_points: evaluate on this many evenly spaced ground-truth rows (``None``: all).
         k_eig: eigenpairs per shape. input: ``"xyz"``, ``"wks"`` or ``"xyz+wks"``. n_wks: WKS energies.
         augment: training augmentation of the xyz input (see :class:`PairDataset`).
+        discretizations: kinds of :data:`DISCRETIZATIONS`; every training shape is also trained on
+            in each (as shape ``<name>~<kind>``, paired with every other training shape and
+            variant), so that the model does not learn one mesher's triangulation. Validation
+            stays on the shapes as given.
         num_workers: processes computing the operators (``≤ 1``: in this process).
         seed: seed of the validation pair subset.
         progress: show the precomputation progress bar.
@@ -273,6 +301,7 @@ class PairDataModule(L.LightningDataModule):
         input: str = "xyz",
         n_wks: int = 128,
         augment: Mapping[str, Any] | None = None,
+        discretizations: Sequence[str] = (),
         num_workers: int = 1,
         seed: int = 0,
         progress: bool = True,
@@ -286,6 +315,10 @@ class PairDataModule(L.LightningDataModule):
         self.n_val_pairs, self.val_points = n_val_pairs, val_points
         self.k_eig, self.input, self.n_wks = int(k_eig), input, int(n_wks)
         self.augment = dict(augment or {})
+        self.discretizations = list(discretizations or ())
+        for kind in self.discretizations:
+            if kind not in DISCRETIZATIONS:
+                raise ValueError(f"unknown discretization {kind!r} (expected one of {', '.join(DISCRETIZATIONS)})")
         self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
         self.dtype = getattr(torch, dtype)
         self.store: dict[str, dict[str, Any]] = {}
@@ -340,6 +373,7 @@ class PairDataModule(L.LightningDataModule):
         train, val = self._split(ds)
         names = list(dict.fromkeys(train + val))
         paths = [str(ds.files[n]) for n in names]
+        paths += [str(discretization_file(ds.files[n], kind)) for n in train for kind in self.discretizations]
         _prepare_all(paths, self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None, self.progress)
 
     def setup(self, stage: str | None = None) -> None:
@@ -348,26 +382,32 @@ class PairDataModule(L.LightningDataModule):
         ds = self._shape_dataset()
         self.train_names, self.val_names = self._split(ds)
         for name in dict.fromkeys(self.train_names + self.val_names):
-            self.store[name] = self._load(ds, name)
+            item = ds[name]
+            self.store[name] = self._load(item["shape"], item["corr"])
+        variants = []
+        for name in self.train_names:
+            for kind in self.discretizations:
+                variants.append(f"{name}~{kind}")
+                self.store[variants[-1]] = self._load(load_shape(discretization_file(ds.files[name], kind)), None)
+        self.train_names += variants
         all_val = [(a, b) for a in self.val_names for b in self.val_names if a != b]
         if self.n_val_pairs is not None and self.n_val_pairs < len(all_val):
             rng = random.Random(self.seed)
             all_val = sorted(rng.sample(all_val, int(self.n_val_pairs)))
         self.val_pairs = all_val
 
-    def _load(self, ds: ShapeDataset, name: str) -> dict[str, Any]:
-        """One prepared shape as tensors (computing what the cache lacks)."""
-        item = ds[name]
-        shape = PreparedShape(item["shape"])
+    def _load(self, raw: Any, corr: np.ndarray | None) -> dict[str, Any]:
+        """One prepared shape (and its ground-truth rows) as tensors (computing what the cache lacks)."""
+        shape = PreparedShape(raw)
         n_wks = self.n_wks if self.uses_wks else None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             ops = shape.diffusion_operators(self.k_eig, dtype=self.dtype)
         rec = {
             "verts": torch.as_tensor(shape.verts, dtype=self.dtype),
-            "faces": torch.as_tensor(shape.faces),
+            "faces": None if shape.faces is None else torch.as_tensor(shape.faces),
             "mass": ops.mass, "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY,
-            "corr": None if item["corr"] is None else torch.as_tensor(item["corr"], dtype=torch.int64),
+            "corr": None if corr is None else torch.as_tensor(corr, dtype=torch.int64),
             "norm_center": torch.as_tensor(shape.center), "norm_scale": float(shape.scale),
         }
         if n_wks:
