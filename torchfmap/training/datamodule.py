@@ -115,6 +115,7 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
     cloud), generated once into ``cache_dir()/discretizations`` (keyed by the file's content,
     written atomically) and reused."""
     from ..data.remesh import remesh
+    from ..errors import ShapeError
     from ..shape import Shape, save_shape
 
     if kind not in DISCRETIZATIONS:
@@ -124,7 +125,19 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
     out = cache_dir() / "discretizations" / f"{path.stem}-{digest}-{kind.replace('+', '_')}.ply"
     if not out.exists():
         shape = load_shape(path)
-        new = Shape(shape.verts, None, name=shape.name) if kind == "pointcloud" else remesh(shape, kind)
+        if kind == "pointcloud":
+            new = Shape(shape.verts, None, name=shape.name)
+        else:
+            # Quadric decimation now and then leaves a non-manifold edge (FAUST_r 021 at half the
+            # faces); a slightly different face count does not.
+            for fraction in (0.5, 0.48, 0.52, 0.45, 0.55):
+                try:
+                    new = remesh(shape, kind, fraction)
+                    break
+                except ShapeError as exc:
+                    error = exc
+            else:
+                raise error
         save_shape(new, out)
     return out
 
