@@ -106,3 +106,23 @@ def test_prealign_rescues_a_turned_target(faust_dir: Path):
         match_with_model(sa, turned, "pretrained", prealign=True)
     with pytest.raises(ValueError, match="prealign needs ZoomOut"):
         match_with_model(sa, turned, "faust_r_xyz", prealign=True, refine="none")
+
+
+def test_adaptation_repairs_a_point_cloud_pair(faust_dir: Path):
+    """082 -> 090 as face-less point clouds: the mesh-trained model gives 13.9 (measured); 30 steps
+    of test-time adaptation, stopped and chosen without ground truth, give 2.1 (measured)."""
+    import warnings
+
+    from torchfmap.shape import ShapeWarning
+
+    a, b = "tr_reg_082", "tr_reg_090"
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
+    pa, pb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ShapeWarning)  # one duplicate point merged
+        plain = match_with_model(pa, pb, "pretrained")
+        adapted = match_with_model(pa, pb, "pretrained", finetune_steps=30)
+    e_plain, e_adapted = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p_s2t, ca, cb)])[0].mean() for r in (plain, adapted))
+    assert adapted.method == "adapted" and adapted.scores["adapted"] < adapted.scores["model"]
+    assert e_plain > 0.08 and e_adapted < 0.5 * e_plain, (e_plain, e_adapted)

@@ -84,8 +84,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
           w_lap: float | None = None, w_dcomm: float | None = None, w_orient: float | None = None,
           mask: str | None = None, basis: str | None = None, k: int | None = None, finetune_steps: int | None = None,
           finetune_lr: float | None = None, rotations: int | None = None, up_axis: int | str | None = None,
-          prealign: bool | None = None, with_classical: bool | None = None, refine: str | None = None, k_final: int | str | None = None,
-          step: int | None = None, zoomout_samples: int | None = 1500, icp_iters: int | None = None,
+          prealign: bool | None = None, with_classical: bool | None = None, refine: str | None = None,
+          k_final: int | str | None = None, step: int | None = None, zoomout_samples: int | None = 1500, icp_iters: int | None = None,
           landmarks: Any = None, partial: bool = False, cache: bool = True, verbose: bool = False) -> MatchResult:
     """Match ``source`` to ``target``: for each source vertex, its target vertex.
 
@@ -150,8 +150,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     given = dict(descriptors=descriptors, n_descr=n_descr, descr_step=descr_step, k_init=k_init, w_desc=w_desc,
                  w_lap=w_lap, w_dcomm=w_dcomm, w_orient=w_orient, mask=mask, basis=basis, k=k, finetune_steps=finetune_steps,
                  finetune_lr=finetune_lr, rotations=rotations, up_axis=up_axis, prealign=prealign,
-                 with_classical=with_classical,
-                 refine=refine, k_final=k_final, step=step, zoomout_samples=zoomout_samples, icp_iters=icp_iters)
+                 with_classical=with_classical, refine=refine, k_final=k_final, step=step, zoomout_samples=zoomout_samples, icp_iters=icp_iters)
     if partial:
         check_partial_options(given, landmarks is not None)
         given["k_init"] = None  # the partial solve reads it below, not as a classical option
