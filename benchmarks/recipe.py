@@ -44,6 +44,8 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "lapres1": ("Laplacian loss in the resolvent form, w_lap = 1", ["model.w_lap=1", "model.lap_mask=resolvent"]),
     "discr": ("each training shape also decimated to half and as a point cloud (data.discretizations)",
               ["data.discretizations=[decimate, pointcloud]"]),
+    "decim": ("each training shape also decimated to half (data.discretizations: [decimate])",
+              ["data.discretizations=[decimate]"]),
     "orth0": ("no orthogonality loss (w_orth = 0 instead of 1)", ["model.w_orth=0"]),
     "orth0.1": ("orthogonality weight 0.1", ["model.w_orth=0.1"]),
     "nobij": ("no bijectivity loss (w_bij = 0 instead of 1)", ["model.w_bij=0"]),
