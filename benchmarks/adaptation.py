@@ -3,7 +3,7 @@
 did not train for.
 
     python benchmarks/adaptation.py [--steps 30] [--every 47] [--limit 8] [--sets faust,pointcloud,synthetic]
-        [--model pretrained] [--out runs/bench/adaptation.jsonl]
+        [--model pretrained] [--out runs/bench/adaptation.jsonl] [--png docs/adaptation.png]
 
 Sets: ``faust``: every ``--every``-th of the 380 ordered FAUST_r test pairs of 080–099 (``--limit``
 of them); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r vertices; the
@@ -11,7 +11,9 @@ model was trained on meshes); ``synthetic``: consecutive pairs of 12 generated b
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
 ``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps)`` (ZoomOut to 200 both
 ways); errors are exact geodesic errors on the target ×100. Records are appended to ``--out``
-so an interrupted run resumes.
+so an interrupted run resumes. ``--png``: the point-cloud pair with the largest error without
+adaptation, drawn on its meshes: the source coloured by its coordinates, the target by those colours
+through the map without and with adaptation.
 """
 from __future__ import annotations
 
@@ -65,6 +67,7 @@ def main() -> int:
     ap.add_argument("--limit", type=int, default=8)
     ap.add_argument("--sets", default="faust,pointcloud,synthetic")
     ap.add_argument("--out", default="runs/bench/adaptation.jsonl")
+    ap.add_argument("--png", default=None, help="draw the worst point-cloud pair before and after adaptation")
     args = ap.parse_args()
     warnings.simplefilter("ignore", ShapeWarning)  # the point clouds' one duplicate point is merged
     data = FAUST_R.__class__(args.data)
@@ -101,7 +104,23 @@ def main() -> int:
         w = int(np.argmax(e0))
         print(f"| {kind} | {len(names)} | {e0.mean():.2f} | {e1.mean():.2f} | {e0[w]:.2f} → {e1[w]:.2f} "
               f"({names[w]}) | {(e1 < e0 - 0.05).sum()} / {(e1 > e0 + 0.05).sum()} | {kept} | {sec:.0f} |")
+        if args.png and kind == "pointcloud":
+            draw(args.png, model, names[w], e0[w], e1[w], args.steps, data)
     return 0
+
+
+def draw(path: str, model, pair: str, e0: float, e1: float, steps: int, data) -> None:
+    from torchfmap.viz import coordinate_colors, render_shapes, transfer_colors
+
+    a, b = pair.split("->")
+    sa, sb = (tfm.load_shape(data / "off" / f"{n}.off") for n in (a, b))
+    pa, pb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
+    colors = coordinate_colors(sa.verts)
+    maps = [tfm.match(pa, pb, model=model, finetune_steps=n or None).p2p_s2t for n in (0, steps)]
+    render_shapes([sa, sb, sb], [colors] + [transfer_colors(colors, sb, m) for m in maps], path,
+                  f"{a} → {b} as point clouds, the shipped model",
+                  titles=[f"source {a}", f"as trained: {e0:.2f}", f"adapted, {steps} steps: {e1:.2f}"])
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
