@@ -48,7 +48,6 @@ def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | Non
     """Compute and cache everything training needs for the shape file ``path`` (idempotent):
     ``k_eig`` eigenpairs, the gradient operators and (if ``n_wks``) the WKS input, of the
     normalised shape (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
-
     shape = PreparedShape(load_shape(path), cache_dir=directory)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
@@ -109,6 +108,11 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
 DISCRETIZATIONS = ("decimate", "subdivide", "decimate+subdivide", "pointcloud")
 
 
+def _check_discretization(kind: str) -> None:
+    if kind not in DISCRETIZATIONS:
+        raise ValueError(f"unknown discretization {kind!r} (expected one of {', '.join(DISCRETIZATIONS)})")
+
+
 def discretization_file(path: str | os.PathLike, kind: str) -> Path:
     """The shape file ``path`` in another discretisation (one of :data:`DISCRETIZATIONS`: quadric
     decimation to half the faces, midpoint subdivision, both, or the vertices alone as a point
@@ -118,8 +122,7 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
     from ..errors import ShapeError
     from ..shape import Shape, save_shape
 
-    if kind not in DISCRETIZATIONS:
-        raise ValueError(f"unknown discretization {kind!r} (expected one of {', '.join(DISCRETIZATIONS)})")
+    _check_discretization(kind)
     path = Path(path)
     digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
     out = cache_dir() / "discretizations" / f"{path.stem}-{digest}-{kind.replace('+', '_')}.ply"
@@ -330,8 +333,7 @@ class PairDataModule(L.LightningDataModule):
         self.augment = dict(augment or {})
         self.discretizations = list(discretizations or ())
         for kind in self.discretizations:
-            if kind not in DISCRETIZATIONS:
-                raise ValueError(f"unknown discretization {kind!r} (expected one of {', '.join(DISCRETIZATIONS)})")
+            _check_discretization(kind)
         self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
         self.dtype = getattr(torch, dtype)
         self.store: dict[str, dict[str, Any]] = {}
