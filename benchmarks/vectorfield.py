@@ -1,4 +1,4 @@
-"""Vector fields as operators (Azencot et al. 2013): the issue-15 targets and a picture of advection.
+"""Vector fields as operators (Azencot et al. 2013): the closed-form targets and a picture of advection.
 
     python benchmarks/vectorfield.py [--k 100] [--png runs/bench/vectorfield.png] [--data ../shared/data/FAUST_r]
 
@@ -40,7 +40,7 @@ from _results import FAUST_R, existing_data
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
-from torchfmap import Shape
+from torchfmap.data.surfaces import spheroid, torus
 from torchfmap.prepared import PreparedShape
 from torchfmap.vectorfield import (
     advect,
@@ -51,32 +51,6 @@ from torchfmap.vectorfield import (
     operator_to_field,
 )
 from torchfmap.viz import _draw_mesh, _save, _view_rotation
-
-
-def _grid_faces(rows: int, cols: int, wrap_rows: bool) -> np.ndarray:
-    i, j = np.meshgrid(np.arange(rows if wrap_rows else rows - 1), np.arange(cols), indexing="ij")
-    a, b = i * cols + j, i * cols + (j + 1) % cols
-    c, d = ((i + 1) % rows) * cols + j, ((i + 1) % rows) * cols + (j + 1) % cols
-    return np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
-
-
-def torus(n_major: int = 96, n_minor: int = 40, R: float = 1.0, r: float = 0.35) -> Shape:
-    phi, theta = np.meshgrid(2 * np.pi * np.arange(n_minor) / n_minor, 2 * np.pi * np.arange(n_major) / n_major,
-                             indexing="ij")
-    rho = R + r * np.cos(phi)
-    verts = np.stack([rho * np.cos(theta), rho * np.sin(theta), r * np.sin(phi)], -1).reshape(-1, 3)
-    return Shape(verts, _grid_faces(n_minor, n_major, True), name="torus")
-
-
-def spheroid(n_rings: int = 40, n_around: int = 64, c: float = 1.6) -> Shape:
-    pol, az = np.meshgrid(np.pi * np.arange(1, n_rings + 1) / (n_rings + 1), 2 * np.pi * np.arange(n_around) / n_around,
-                          indexing="ij")
-    ring = np.stack([np.sin(pol) * np.cos(az), np.sin(pol) * np.sin(az), c * np.cos(pol)], -1).reshape(-1, 3)
-    n, j, last = ring.shape[0], np.arange(n_around), (n_rings - 1) * n_around
-    caps = [np.stack([np.full(n_around, n), j, (j + 1) % n_around], -1),
-            np.stack([np.full(n_around, n + 1), last + (j + 1) % n_around, last + j], -1)]
-    faces = np.concatenate([_grid_faces(n_rings, n_around, False), *caps])
-    return Shape(np.concatenate([ring, [[0, 0, c], [0, 0, -c]]]), faces, name="spheroid")
 
 
 def rotation(points: np.ndarray) -> np.ndarray:

@@ -9,6 +9,8 @@ import pytest
 import torch
 
 from torchfmap import Shape, compute_basis
+from torchfmap.data.surfaces import spheroid as spheroid_mesh
+from torchfmap.data.surfaces import torus as torus_mesh
 from torchfmap.fmap.convert import pointmap_to_fmap
 from torchfmap.vectorfield import (
     advect,
@@ -20,39 +22,6 @@ from torchfmap.vectorfield import (
     operator_to_field,
     transport_field,
 )
-
-
-def _grid_faces(rows: int, cols: int, wrap_rows: bool) -> np.ndarray:
-    """Two triangles per cell of a ``rows × cols`` vertex grid, periodic in the columns."""
-    i, j = np.meshgrid(np.arange(rows if wrap_rows else rows - 1), np.arange(cols), indexing="ij")
-    a = i * cols + j
-    b = i * cols + (j + 1) % cols
-    c = ((i + 1) % rows) * cols + j
-    d = ((i + 1) % rows) * cols + (j + 1) % cols
-    return np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
-
-
-def numpy_torus(n_major: int = 96, n_minor: int = 40, R: float = 1.0, r: float = 0.35) -> Shape:
-    """A torus about z (``n_major · n_minor`` vertices), invariant under rotations by ``2π / n_major``."""
-    phi, theta = np.meshgrid(2 * np.pi * np.arange(n_minor) / n_minor, 2 * np.pi * np.arange(n_major) / n_major,
-                             indexing="ij")
-    rho = R + r * np.cos(phi)
-    verts = np.stack([rho * np.cos(theta), rho * np.sin(theta), r * np.sin(phi)], -1).reshape(-1, 3)
-    return Shape(verts, _grid_faces(n_minor, n_major, wrap_rows=True), name="torus")
-
-
-def numpy_spheroid(n_rings: int = 40, n_around: int = 64, c: float = 1.6) -> Shape:
-    """A prolate spheroid ``x² + y² + (z / c)² = 1`` (genus 0): latitude rings plus two poles."""
-    polar = np.pi * np.arange(1, n_rings + 1) / (n_rings + 1)
-    pol, az = np.meshgrid(polar, 2 * np.pi * np.arange(n_around) / n_around, indexing="ij")
-    ring = np.stack([np.sin(pol) * np.cos(az), np.sin(pol) * np.sin(az), c * np.cos(pol)], -1).reshape(-1, 3)
-    n = ring.shape[0]
-    verts = np.concatenate([ring, [[0, 0, c], [0, 0, -c]]])
-    j = np.arange(n_around)
-    top = np.stack([np.full(n_around, n), j, (j + 1) % n_around], -1)
-    last = (n_rings - 1) * n_around
-    bottom = np.stack([np.full(n_around, n + 1), last + (j + 1) % n_around, last + j], -1)
-    return Shape(verts, np.concatenate([_grid_faces(n_rings, n_around, wrap_rows=False), top, bottom]), name="spheroid")
 
 
 def rotation_field(points: np.ndarray) -> np.ndarray:
@@ -75,18 +44,18 @@ def rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 @pytest.fixture(scope="module")
 def torus():
-    s = numpy_torus()
+    s = torus_mesh()
     return s, compute_basis(s, 100, cache=False)
 
 
 @pytest.fixture(scope="module")
 def spheroid():
-    s = numpy_spheroid()
+    s = spheroid_mesh()
     return s, compute_basis(s, 100, cache=False)
 
 
 def test_face_gradients_of_linear_functions_are_the_tangent_part_of_their_axis():
-    s = numpy_spheroid(8, 12)
+    s = spheroid_mesh(8, 12)
     verts, faces = torch.as_tensor(s.verts), torch.as_tensor(s.faces)
     grads, areas, normals = face_gradients(verts, faces)
     a = torch.tensor([0.3, -1.2, 0.7], dtype=torch.float64)
@@ -187,7 +156,7 @@ def _spectral_gap_k(evals: torch.Tensor, k_max: int) -> int:
 
 
 def test_transport_through_identity_and_permutation_maps_gives_back_the_field():
-    x = numpy_torus(48, 20)
+    x = torus_mesh(48, 20)
     basis_x = compute_basis(x, 61, cache=False)
     k = _spectral_gap_k(basis_x.evals, 60)
     basis_x = basis_x.truncate(k)
