@@ -220,6 +220,17 @@ def _save_fmap(path: str, C) -> None:
 # --------------------------------------------------------------------------------------------- parser
 
 
+def _add_picture_arguments(p: argparse.ArgumentParser, output: str, up_help: str) -> None:
+    """SOURCE TARGET MAP.txt -o OUTPUT [--title] [--up]: what ``render`` and ``view`` both read
+    (through :func:`_shapes_and_map`)."""
+    p.add_argument("source", metavar="SOURCE")
+    p.add_argument("target", metavar="TARGET")
+    p.add_argument("map", metavar="MAP.txt")
+    p.add_argument("-o", "--output", required=True, metavar=output)
+    p.add_argument("--title", default=None)
+    p.add_argument("--up", default="y", choices=["x", "y", "z"], help=up_help)
+
+
 def _add_match_options(p: argparse.ArgumentParser) -> None:
     c, r = CLASSICAL_DEFAULTS, REFINE_DEFAULTS
     g = p.add_argument_group("classical pipeline (refused with --model)")
@@ -361,12 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write one self-contained HTML file (no network needed to open it): SOURCE and "
                                    "TARGET side by side, TARGET coloured through the map, both rotatable and "
                                    "zoomable; clicking a SOURCE vertex marks its image on TARGET.")
-    p.add_argument("source", metavar="SOURCE")
-    p.add_argument("target", metavar="TARGET")
-    p.add_argument("map", metavar="MAP.txt")
-    p.add_argument("-o", "--output", required=True, metavar="VIEW.html")
-    p.add_argument("--title", default=None)
-    p.add_argument("--up", default="y", choices=["x", "y", "z"], help="axis drawn upwards at first (default y)")
+    _add_picture_arguments(p, "VIEW.html", "axis drawn upwards at first (default y)")
 
     p = sub.add_parser("align", help="move SOURCE rigidly onto TARGET (ICP, no correspondences needed)",
                        description="Rigid alignment of SOURCE onto TARGET by ICP (point-to-plane, nearest points on "
@@ -432,12 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="draw a correspondence as a PNG",
                        description="Source coloured by its xyz coordinates, target by those colours pulled "
                                    "through the map, side by side, same camera.")
-    p.add_argument("source", metavar="SOURCE")
-    p.add_argument("target", metavar="TARGET")
-    p.add_argument("map", metavar="MAP.txt")
-    p.add_argument("-o", "--output", required=True, metavar="PICTURE.png")
-    p.add_argument("--title", default=None)
-    p.add_argument("--up", default="y", choices=["x", "y", "z"], help="axis drawn upwards (default y)")
+    _add_picture_arguments(p, "PICTURE.png", "axis drawn upwards (default y)")
     p.add_argument("--azimuth", type=float, default=0.0, help="turn about the up axis, degrees (default 0: front)")
     return parser
 
