@@ -419,19 +419,21 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     return result
 
 
+def _best_maps(net, x, y, feature_pairs, k: int, keep: int) -> list[torch.Tensor]:
+    """The ``keep`` maps ``C`` ``[k, k]`` with the smallest ``||C^T C - I||`` of their point maps among
+    those of the ``(features of x, features of y)`` pairs, best first."""
+    phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
+    maps = [net.fmaps(cx, cy, x, y, k=k, both=False)[0] for cx, cy in feature_pairs]
+    scores = [orthogonality_error(adjoint_fmap_to_pointmap(C, phi_x, phi_y), phi_x, phi_y, mass_y) for C in maps]
+    return [maps[i] for i in sorted(range(len(maps)), key=scores.__getitem__)[:keep]]
+
+
 def _rotation_candidates(net, x, y, fx, fy, k: int, rotations: int, axis: int, keep: int = 2) -> list[torch.Tensor]:
     """The ``keep`` best-scoring maps with one shape rotated (the unrotated ``C`` is the caller's)."""
-    phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
-    scored = []
-    for which in ("x", "y"):
-        for i in range(1, rotations):
-            angle = 2 * math.pi * i / rotations
-            cx = net.features(rotate_input(x, angle, axis)) if which == "x" else fx
-            cy = net.features(rotate_input(y, angle, axis)) if which == "y" else fy
-            Cr = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
-            scored.append((orthogonality_error(adjoint_fmap_to_pointmap(Cr, phi_x, phi_y), phi_x, phi_y, mass_y), Cr))
-    scored.sort(key=lambda sc: sc[0])
-    return [Cr for _, Cr in scored[:keep]]
+    angles = [2 * math.pi * i / rotations for i in range(1, rotations)]
+    pairs = [(net.features(rotate_input(x, a, axis)), fy) for a in angles]
+    pairs += [(fx, net.features(rotate_input(y, a, axis))) for a in angles]
+    return _best_maps(net, x, y, pairs, k, keep)
 
 
 def _prealigned_candidates(net, X: PreparedShape, Y: PreparedShape, x, y, fx, fy, k: int, n_fits: int = 6,
@@ -443,14 +445,10 @@ def _prealigned_candidates(net, X: PreparedShape, Y: PreparedShape, x, y, fx, fy
     hold the right one, and the map tells it."""
     from .align import prealign_rotations
 
-    phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
-    scored = []
+    pairs = []
     for R in prealign_rotations(Y, X, n=n_fits):
-        for cx, cy in ((fx, net.features(turn_input(y, R))), (net.features(turn_input(x, R.T)), fy)):
-            Cr = net.fmaps(cx, cy, x, y, k=k, both=False)[0]
-            scored.append((orthogonality_error(adjoint_fmap_to_pointmap(Cr, phi_x, phi_y), phi_x, phi_y, mass_y), Cr))
-    scored.sort(key=lambda sc: sc[0])
-    return [Cr for _, Cr in scored[:keep]]
+        pairs += [(fx, net.features(turn_input(y, R))), (net.features(turn_input(x, R.T)), fy)]
+    return _best_maps(net, x, y, pairs, k, keep)
 
 
 def match_shapes(source: Any, target: Any, **options: Any) -> MatchResult:
