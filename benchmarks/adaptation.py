@@ -27,6 +27,7 @@ import json
 import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 from _results import FAUST_R, load_results
@@ -70,8 +71,7 @@ def main() -> int:
     ap.add_argument("--png", default=None, help="draw the worst point-cloud pair before and after adaptation")
     args = ap.parse_args()
     warnings.simplefilter("ignore", ShapeWarning)  # the point clouds' one duplicate point is merged
-    data = FAUST_R.__class__(args.data)
-    data = data if data.exists() else None
+    data = Path(args.data) if Path(args.data).exists() else None  # the generated set runs without it
     key = lambda r: (r["set"], r["pair"], r["steps"])  # noqa: E731
     done = load_results(args.out, key)
     model = tfm.load_model(args.model)
