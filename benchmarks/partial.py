@@ -1,6 +1,7 @@
 """Partial matching on FAUST_r: a part of one pose matched to another pose of the same person.
 
-    python benchmarks/partial.py [--pairs N] [--data DIR] [--kinds cut,holes] [--model pretrained] [--no-baseline]
+    python benchmarks/partial.py [--pairs N] [--data DIR] [--kinds cut,holes] [--model pretrained,pretrained_partial]
+                                 [--no-baseline]
                                  [--candidates auto|none]
 
 For ``N`` pairs ``(a, b)`` of 080–099 with ``a // 10 == b // 10`` and ``a ≠ b`` (chosen
@@ -14,7 +15,8 @@ the whole of ``b``:
   boundary-weighted descriptor, commutativity and orientation terms, partial ZoomOut 30 → 100, by
   default 3 candidates (``k_init``, WKS energy range) selected by metric distortion + orientation
   (``--candidates none``: the single solve);
-- with ``--model``: ``partial (model)``, the same solve driven by the network's per-vertex features;
+- with ``--model``: ``partial (<model>)``, the same solve driven by each network's per-vertex
+  features (the part's WKS input on ``b``'s energy grid, as ``torchfmap match --partial --model`` does);
 - ``whole a (ref.)``: the uncut ``a`` matched to ``b`` by the full pipeline, read on the part's
   vertices: what the pair allows without partiality (a pair the full pipeline gets wrong whole is
   hard for the partial path too).
@@ -41,7 +43,7 @@ import torch
 
 import torchfmap as tfm
 from torchfmap.data.datasets import read_vts
-from torchfmap.data.partial import holes, plane_cut
+from torchfmap.data.partial import random_part
 from torchfmap.eval import GeodesicDistances, geodesic_error
 from torchfmap.fmap.partial import match_partial, partial_wks
 from torchfmap.prepared import PreparedShape, ensure_bases
@@ -66,13 +68,6 @@ def choose_pairs(n: int) -> list[tuple[int, int]]:
     return out
 
 
-def make_part(shape, kind: str, seed: int):
-    rng = np.random.default_rng(seed)
-    if kind == "cut":
-        return plane_cut(shape, float(rng.uniform(0.25, 0.40)), seed=seed)
-    return holes(shape, int(rng.integers(3, 7)), float(rng.uniform(0.10, 0.25)), seed=seed)
-
-
 def ground_truth(kept: np.ndarray, vts_a: np.ndarray, vts_b: np.ndarray, n_a: int) -> tuple[np.ndarray, np.ndarray]:
     """``(part vertices, b vertices)``: the rows of the .vts files whose a-vertex the part kept."""
     inv = np.full(n_a, -1, dtype=np.int64)
@@ -95,7 +90,7 @@ def run_partial(X: PreparedShape, Y: PreparedShape, args, net=None):
         cfg = net.config
         with torch.no_grad():
             x = network_side(X, cfg["input"], cfg["n_wks"], cfg["k_eig"])
-            y = network_side(Y, cfg["input"], cfg["n_wks"], cfg["k_eig"])
+            y = network_side(Y, cfg["input"], cfg["n_wks"], cfg["k_eig"], reference=X)
             dx, dy = net.features(x)[0].double(), net.features(y)[0].double()
     W, _ = X.operators()
     cand = None if args.candidates == "none" else args.candidates
@@ -109,7 +104,9 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=6, help="number of (a, b) pairs (default 6)")
     ap.add_argument("--data", default=str(DATA), help="the FAUST_r folder")
     ap.add_argument("--kinds", default="cut,holes", help="comma-separated: cut, holes")
-    ap.add_argument("--model", default=None, help="also run the partial path on a model's features (e.g. pretrained)")
+    ap.add_argument("--model", default=None,
+                    help="also run the partial path on models' features (comma-separated, e.g. "
+                         "pretrained,pretrained_partial)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the full-shape pipeline")
     ap.add_argument("--no-reference", action="store_true",
                     help="skip the reference row: the uncut shape a matched to b by the full pipeline")
@@ -128,9 +125,9 @@ def main() -> None:
     if not (root / "off").is_dir():
         raise SystemExit(f"no FAUST_r data at {root}")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    net = tfm.load_model(args.model) if args.model else None
+    nets = {f"partial ({m})": tfm.load_model(m) for m in (args.model.split(",") if args.model else [])}
     pairs = choose_pairs(args.pairs)
-    methods = ([] if args.no_baseline else ["full pipeline"]) + ["partial"] + (["partial (model)"] if net else [])
+    methods = ([] if args.no_baseline else ["full pipeline"]) + ["partial"] + list(nets)
     methods += [] if args.no_reference else ["whole a (ref.)"]
     whole_maps: dict[tuple[int, int], np.ndarray] = {}
     results: dict[tuple[str, str], list[tuple[float, float]]] = {}
@@ -145,7 +142,7 @@ def main() -> None:
     for kind in args.kinds.split(","):
         for p, (a, b) in enumerate(pairs):
             (sa, vts_a), (sb, vts_b) = get(a), get(b)
-            part = make_part(sa, kind, seed=1000 * p + a * 10 + b % 10)
+            part = random_part(sa, kind, seed=1000 * p + a * 10 + b % 10)
             src, tgt = ground_truth(part.kept, vts_a, vts_b, sa.n_verts)
             if args.eval_points and src.size > args.eval_points:
                 sel = np.linspace(0, src.size - 1, args.eval_points).round().astype(np.int64)
@@ -167,21 +164,21 @@ def main() -> None:
                     Y = PreparedShape(part.shape, scale=X.scale)
                     if Y.n_verts != part.shape.n_verts:  # preparation must not re-index: ground truth is by index
                         raise SystemExit(f"preparing the part changed its vertex count ({part.shape.n_verts} -> {Y.n_verts})")
-                    p2p = run_partial(X, Y, args, net if m == "partial (model)" else None).p2p_part2full.cpu().numpy()
+                    p2p = run_partial(X, Y, args, nets.get(m)).p2p_part2full.cpu().numpy()
                 sec = time.perf_counter() - t
                 err = 100 * float(np.mean(geodesic_error(sb, p2p, src, tgt, geo=geos[b])))
                 results.setdefault((kind, m), []).append((err, sec))
                 if args.verbose:
-                    print(f"  {kind:5s} {a:03d}->{b:03d} removed {100 * part.removed_fraction:4.1f}%  {m:16s} "
+                    print(f"  {kind:5s} {a:03d}->{b:03d} removed {100 * part.removed_fraction:4.1f}%  {m:30s} "
                           f"err {err:6.2f}  {sec:5.1f} s", flush=True)
     print(f"\nFAUST_r partial benchmark: {len(pairs)} pairs, mean geodesic error x100 on the target (exact, "
           f"{args.eval_points or 'all'} ground-truth points a pair)")
-    print(f"| {'parts':5s} | {'method':16s} | {'mean':>6s} | {'median':>6s} | {'max':>6s} | {'s/pair':>6s} |")
-    print(f"|{'-' * 7}|{'-' * 18}|{'-' * 8}|{'-' * 8}|{'-' * 8}|{'-' * 8}|")
+    print(f"| {'parts':5s} | {'method':30s} | {'mean':>6s} | {'median':>6s} | {'max':>6s} | {'s/pair':>6s} |")
+    print(f"|{'-' * 7}|{'-' * 32}|{'-' * 8}|{'-' * 8}|{'-' * 8}|{'-' * 8}|")
     for (kind, m), vals in results.items():
         e = np.array([v[0] for v in vals])
         s = np.array([v[1] for v in vals])
-        print(f"| {kind:5s} | {m:16s} | {e.mean():6.2f} | {np.median(e):6.2f} | {e.max():6.2f} | {s.mean():6.1f} |")
+        print(f"| {kind:5s} | {m:30s} | {e.mean():6.2f} | {np.median(e):6.2f} | {e.max():6.2f} | {s.mean():6.1f} |")
 
 
 if __name__ == "__main__":

@@ -350,3 +350,20 @@ def test_fmap_loss_zero_at_isometry(spheres):
     total, terms = L.FMapLoss(w_lap=1.0)(C, C_yx, bx.evals[None], by.evals[None], C_soft_xy=C.clone(), C_soft_yx=C_yx.clone())
     assert set(terms) == {"bij", "orth", "lap", "couple"}
     assert float(total) < 1e-10
+
+
+def test_partial_orthogonality_loss_is_zero_on_the_slanted_identity():
+    """A part's first r functions carried exactly, the others to nothing: ‖CCᵀ − diag(1_r, 0)‖² = 0;
+    a map with orthonormal rows is off by the k − r missing ones; the gradient is exact."""
+    from torchfmap.nn.losses import partial_orthogonality_loss
+
+    k_p, k_f, r = 6, 8, 4
+    C = torch.zeros(1, k_p, k_f, dtype=torch.float64)
+    C[0, :r, :r] = torch.linalg.qr(torch.randn(r, r, dtype=torch.float64))[0]
+    assert float(partial_orthogonality_loss(C, r)) < 1e-20
+    Q = torch.linalg.qr(torch.randn(k_f, k_p, dtype=torch.float64))[0].T[None]  # orthonormal rows
+    assert float(partial_orthogonality_loss(Q, r)) == pytest.approx(k_p - r)
+    assert torch.allclose(partial_orthogonality_loss(torch.cat([C, Q]), torch.tensor([r, r]), reduction="none"),
+                          torch.tensor([0.0, k_p - r], dtype=torch.float64), atol=1e-12)
+    X = torch.randn(2, k_p, k_f, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda c: partial_orthogonality_loss(c, 3), (X,))

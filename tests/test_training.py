@@ -90,6 +90,59 @@ def test_discretizations_add_remeshed_and_point_cloud_training_shapes(tmp_cache)
         smoke_datamodule(discretizations=["voxels"])
 
 
+def test_partial_training_pairs_parts_with_full_shapes(tmp_cache):
+    """data.partial: each training shape also gives a cut and a holed part, kept at its full
+    shape's scale, paired as y with the other full shapes; validation pairs are parts of the
+    validation shapes, with ground truth only on the vertices they kept."""
+    from torchfmap.training.datamodule import part_file
+
+    dm = smoke_datamodule(partial=["cut", "holes"], input="xyz+wks", n_wks=16)
+    dm.prepare_data()
+    dm.setup("fit")
+    originals = [n for n in dm.train_names if "~" not in n]
+    assert len(originals) == 4 and set(dm.parts) == {f"{n}~{k}" for n in originals + dm.val_names for k in ("cut", "holes")}
+    name = originals[0]
+    cut, full = dm.store[f"{name}~cut"], dm.store[name]
+    area = float(cut["mass"].double().sum())
+    assert cut["partial"] and not full["partial"]
+    assert 0.55 < area < 0.8  # a plane cut removes 25-40 % of the area: the part keeps its fraction
+    file, kept = part_file(dm._shape_dataset().files[name], "cut", dm._part_seed(name, 0))
+    assert kept.size == cut["verts"].shape[0] and file.exists()
+    # The part's WKS input is on its full shape's energy grid: at the highest (most local)
+    # energy, values at kept vertices stay near the full shape's.
+    top_part, top_full = cut["wks"][:, -1].double(), full["wks"][kept, -1].double()
+    assert float((top_part - top_full).abs().median() / top_full.abs().median()) < 0.3
+    pairs = dm.train_dataset().pairs
+    partial = [(a, b) for a, b in pairs if "~" in b]
+    assert len(partial) == 8 * 3 and all("~" not in a and dm.parts[b] != a for a, b in partial)
+    assert len(pairs) == 4 * 3 + len(partial)  # the full pairs stay
+    assert all("~" in b for _, b in dm.val_pairs) and all("~" not in a for a, _ in dm.val_pairs)
+    v = next(iter(dm.val_dataloader()))
+    cy = v["y"]["corr"]
+    assert (cy < 0).any() and (cy >= 0).any() and int(cy.max()) < v["y"]["verts"].shape[1]
+
+    m = FMapModule(input="xyz+wks", n_wks=16, k_eig=24, width=8, n_blocks=1, out_channels=8, k=8)
+    i = pairs.index(partial[0])
+    loss, terms = m.compute_loss(collate_pair([dm.train_dataset()[i]]))
+    assert torch.isfinite(loss) and set(terms) == {"partial_orth", "couple"}
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+    assert np.isfinite(m.validation_step(v, 0))
+    with pytest.raises(ValueError, match="unknown part kind"):
+        smoke_datamodule(partial=["slices"])
+
+
+def test_init_starts_from_the_given_weights(tmp_cache, tmp_path):
+    """``init``: fine-tuning starts from a checkpoint's weights (its validation error at step 0),
+    and a resumed run ignores it."""
+    first = fit(smoke_config("trainer.max_steps=10"), out=tmp_path / "a", quiet=True)
+    cfg = smoke_config("trainer.max_steps=2", f"init={first['last_ckpt']}", "validate_before=true")
+    second = fit(cfg, out=tmp_path / "b", quiet=True)
+    assert second["initial_geo_err"] == pytest.approx(first["val_geo_err"], abs=1e-6)
+    scratch = fit(smoke_config("trainer.max_steps=2", "validate_before=true"), out=tmp_path / "c", quiet=True)
+    assert scratch["initial_geo_err"] != pytest.approx(first["val_geo_err"], abs=1e-3)
+
+
 def test_random_rotation_is_a_rotation():
     for mode in ("up", "so3"):
         R = random_rotation(mode, up_axis=1)

@@ -47,17 +47,19 @@ def batch_side(side: dict[str, Any]) -> dict[str, Any]:
 
 
 def network_side(shape: PreparedShape, input: str, n_wks: int, k_eig: int, *, dtype: torch.dtype = torch.float32,
-                 device: torch.device | str | None = None, batched: bool = True) -> dict[str, Any]:
+                 device: torch.device | str | None = None, batched: bool = True,
+                 reference: PreparedShape | None = None) -> dict[str, Any]:
     """Everything a network reads for one prepared shape, as a dict of tensors (a "side"):
     ``feat`` ``[n, C]`` (input), ``verts`` ``[n, 3]``, ``mass`` ``[n]``, ``evals`` ``[k_eig]``,
     ``evecs`` ``[n, k_eig]``, ``gradX``/``gradY`` sparse ``[n, n]``, ``name``; batched (``[1, …]``) by default.
 
-    The WKS input is computed in float64 from the float64 basis, then cast.
+    The WKS input is computed in float64 from the float64 basis, then cast; ``reference``: for a
+    part, the full shape whose WKS energy grid it takes (:meth:`PreparedShape.wks_input`).
     """
     input_channels(input, n_wks)
     ops = shape.diffusion_operators(k_eig, dtype=dtype, device=device)
     xyz = torch.as_tensor(shape.verts, dtype=dtype, device=device)
-    w = shape.wks_input(n_wks, k_eig).to(device) if "wks" in input else None
+    w = shape.wks_input(n_wks, k_eig, reference).to(device) if "wks" in input else None
     side = {"name": shape.name, "feat": input_features(input, xyz, w), "verts": xyz, "mass": ops.mass,
             "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY}
     return batch_side(side) if batched else side

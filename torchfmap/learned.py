@@ -20,8 +20,11 @@ __all__ = ["load_model", "zoomout_size", "PRETRAINED", "PRETRAINED_DIR"]
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 #: Shipped models. "pretrained" is the recommended one (WKS input); "faust_r_xyz" is the earlier
-#: xyz-input model, kept because it is not rotation invariant (what the orientation search is for).
-PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt", "faust_r_xyz": "faust_r_xyz.ckpt"}
+#: xyz-input model, kept because it is not rotation invariant (what the orientation search is for);
+#: "pretrained_partial" is "pretrained" fine-tuned on parts (configs/faust_r_partial.yaml), for
+#: ``match(..., partial=True)``.
+PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt", "faust_r_xyz": "faust_r_xyz.ckpt",
+              "pretrained_partial": "faust_r_partial.ckpt"}
 
 
 def load_model(name_or_path: Any, map_location: str | torch.device = "cpu") -> FMapNet:
@@ -29,7 +32,7 @@ def load_model(name_or_path: Any, map_location: str | torch.device = "cpu") -> F
 
     Args:
         name_or_path: a name of :data:`PRETRAINED` (``"pretrained"`` = ``"faust_r"``, WKS input;
-            ``"faust_r_xyz"``, xyz input), a checkpoint path written by ``train.py`` (or its
+            ``"faust_r_xyz"``, xyz input; ``"pretrained_partial"``, for parts), a checkpoint path written by ``train.py`` (or its
             folder, for its ``last.ckpt``), or a module (returned as is).
         map_location: device to load the weights on.
 

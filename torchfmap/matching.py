@@ -214,8 +214,10 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
         cfg = net.config
         param = next(net.parameters())
         with torch.no_grad():
+            # The part reads WKS on the full shape's energy grid, as in partial training.
             fy, fx = (net.features(network_side(s, cfg["input"], cfg["n_wks"], int(cfg["k_eig"]), dtype=param.dtype,
-                                                device=param.device))[0].double().cpu() for s in (Y, X))
+                                                device=param.device, reference=ref))[0].double().cpu()
+                      for s, ref in ((Y, X), (X, None)))
         dy, dx = fy, fx
     tick("features")
     with torch_threads(1):

@@ -185,9 +185,10 @@ class PreparedShape:
             return None
         return have[0][:k], have[1][:, :k], have[2]
 
-    def in_cache(self, k: int, *, gradients: bool = False, wks: int | None = None) -> bool:
+    def in_cache(self, k: int, *, gradients: bool = False, wks: int | None = None,
+                 reference: "PreparedShape | None" = None) -> bool:
         """Whether ``k`` eigenpairs (and the gradient operators, and the WKS input of ``wks``
-        energies) can be had without computing anything."""
+        energies on ``reference``'s grid, see :meth:`wks_input`) can be had without computing anything."""
         if self.cached_basis(k) is None:
             return False
         if not self.cache:
@@ -195,7 +196,7 @@ class PreparedShape:
         d = cache_dir(self.cache_dir)
         if gradients and not (d / f"{self._gradient_entry(_K_NEIGHBORS)}.npz").exists():
             return False
-        return not wks or (d / f"{self._wks_entry(wks, k)}.npz").exists()
+        return not wks or (d / f"{self._wks_entry(wks, k, reference)}.npz").exists()
 
     def basis_arrays(self, k: int, *, mass: str = "lumped", potential: np.ndarray | None = None,
                      workers: int | None = None) -> Arrays:
@@ -241,16 +242,26 @@ class PreparedShape:
             self._memo[memo_key] = spectral_descriptors(self.basis(k), kind, n_descr, step)
         return self._memo[memo_key]
 
-    def wks_input(self, n_wks: int, k: int) -> "torch.Tensor":
-        """``[n, n_wks]`` float64 WKS of all energies (the network input of WKS models), cached on disk."""
-        memo_key = ("wks_input", n_wks, k)
+    def wks_input(self, n_wks: int, k: int, reference: "PreparedShape | None" = None) -> "torch.Tensor":
+        """``[n, n_wks]`` float64 WKS of all energies (the network input of WKS models), cached on disk.
+
+        ``reference``: for a part (prepared at its full shape's scale), the full shape whose energy
+        grid and normalisation it takes (:func:`~torchfmap.descriptors.spectral_descriptors`), so
+        that the network reads the same values at corresponding interior points; a part's own grid
+        is shifted by its smaller area and changes every channel."""
+        memo_key = ("wks_input", n_wks, k, None if reference is None else reference.key)
         if memo_key not in self._memo:
             import torch
 
-            entry_name = self._wks_entry(n_wks, k)
+            entry_name = self._wks_entry(n_wks, k, reference)
             stored = load_entry(entry_name, self.cache_dir) if self.cache else None
             if stored is None:
-                w = self.descriptors("wks", n_wks, 1, k)
+                if reference is None:
+                    w = self.descriptors("wks", n_wks, 1, k)
+                else:
+                    from .descriptors import spectral_descriptors
+
+                    w = spectral_descriptors(self.basis(k), "wks", n_wks, 1, reference=reference.basis(k))
                 if self.cache:
                     save_entry(entry_name, {"wks": w.numpy()}, self.cache_dir)
             else:
@@ -315,8 +326,8 @@ class PreparedShape:
     def _gradient_entry(self, k_neighbors: int) -> str:
         return f"{self.key}-gradops-v{_GRAD_VERSION}" + (f"-nn{k_neighbors}" if self.faces is None else "")
 
-    def _wks_entry(self, n_wks: int, k: int) -> str:
-        return f"{self.key}-wks{n_wks}-k{k}"
+    def _wks_entry(self, n_wks: int, k: int, reference: "PreparedShape | None" = None) -> str:
+        return f"{self.key}-wks{n_wks}-k{k}" + ("" if reference is None else f"-ref{reference.key[:16]}")
 
     def diffusion_operators(self, k_eig: int, *, k_neighbors: int = _K_NEIGHBORS, dtype: "torch.dtype | None" = None,
                             device: "torch.device | str | None" = None) -> "DiffusionOperators":

@@ -19,7 +19,10 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from ..shape import Shape, _edge_counts
 
-__all__ = ["PartialShape", "holes", "plane_cut", "submesh"]
+__all__ = ["PARTS", "PartialShape", "holes", "plane_cut", "random_part", "submesh"]
+
+#: Kinds of part :func:`random_part` draws.
+PARTS = ("cut", "holes")
 
 
 @dataclass
@@ -225,3 +228,14 @@ def holes(shape: Shape, n_holes: int, fraction: float, seed: int = 0, tol: float
             yield dist, 0.0, float(dist.max())
 
     return _closest_fit(shape, scores(), fraction, tol)
+
+
+def random_part(shape: Shape, kind: str, seed: int = 0) -> PartialShape:
+    """A random part of the kinds the partial benchmark and partial training use: ``"cut"``, a
+    plane removing 25–40 % of the area; ``"holes"``, 3–6 discs removing 10–25 % (drawn from ``seed``)."""
+    if kind not in PARTS:
+        raise ValueError(f"unknown part kind {kind!r} (expected one of {', '.join(PARTS)})")
+    rng = np.random.default_rng(seed)
+    if kind == "cut":
+        return plane_cut(shape, float(rng.uniform(0.25, 0.40)), seed=seed)
+    return holes(shape, int(rng.integers(3, 7)), float(rng.uniform(0.10, 0.25)), seed=seed)

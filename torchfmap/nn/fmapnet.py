@@ -64,6 +64,9 @@ class FMapNet(torch.nn.Module):
             Laplacian term, ``"difference"`` (``‖CΛ − ΛC‖²``) or ``"resolvent"`` (dimensionless).
         tau: temperature of the soft maps; n_soft: vertices sampled per shape for the coupling
             term (``None``/0: all); soft_chunk: rows per chunk of the soft map.
+        w_partial_orth: weight of :func:`~torchfmap.nn.losses.partial_orthogonality_loss` on pairs
+            whose ``y`` is a part of ``x`` (``y["partial"]``, learned partial matching), whose loss
+            is that term and the coupling alone.
         up_axis: the data's up axis (``"x"``, ``"y"``, ``"z"``): the axis about which test-time
             orientation search turns xyz input (:func:`torchfmap.match`, ``rotations``).
     """
@@ -72,7 +75,8 @@ class FMapNet(torch.nn.Module):
                  width: int = 128, n_blocks: int = 4, out_channels: int = 256, dropout: bool = False, n_layers: int = 3,
                  k: int = 50, lam: float = 1e-3, mask: str = "resolvent", w_bij: float = 1.0, w_orth: float = 1.0,
                  w_lap: float = 0.0, w_couple: float = 1.0, tau: float = 0.07, n_soft: int | None = None,
-                 soft_chunk: int = 2048, up_axis: str = "z", lap_mask: str = "difference") -> None:
+                 soft_chunk: int = 2048, up_axis: str = "z", lap_mask: str = "difference",
+                 w_partial_orth: float = 1.0) -> None:
         super().__init__()
         if k > k_eig:
             raise ValueError(f"k={k} functional-map size exceeds k_eig={k_eig} eigenpairs")
@@ -82,6 +86,7 @@ class FMapNet(torch.nn.Module):
         if lap_mask not in ("difference", "resolvent"):
             raise ValueError(f"unknown lap_mask {lap_mask!r} (expected 'difference' or 'resolvent')")
         self.loss_fn = FMapLoss(w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, lap_mask=lap_mask)
+        self.w_partial_orth = float(w_partial_orth)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "FMapNet":
@@ -121,8 +126,10 @@ class FMapNet(torch.nn.Module):
             return None
         return torch.randperm(n, device=device)[: int(m)]
 
-    def soft_fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, k: int | None = None):
-        """``(Φ_y⁺ Π_yx Φ_x, Φ_x⁺ Π_xy Φ_y)`` ``[1, k, k]``, on ``n_soft`` sampled vertices per shape if set."""
+    def soft_fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, k: int | None = None,
+                   both: bool = True):
+        """``(Φ_y⁺ Π_yx Φ_x, Φ_x⁺ Π_xy Φ_y)`` ``[1, k, k]`` (the first alone with ``both=False``), on
+        ``n_soft`` sampled vertices per shape if set."""
         cfg = self.config
         k = cfg["k"] if k is None else k
         sides = []
@@ -138,6 +145,8 @@ class FMapNet(torch.nn.Module):
         with _full_precision(fx):
             fx, fy = fx.to(ex.dtype), fy.to(ey.dtype)
             C_soft_xy = soft_fmap(fy, fx, ex, ey, my, cfg["tau"], chunk=cfg["soft_chunk"])
+            if not both:
+                return C_soft_xy
             C_soft_yx = soft_fmap(fx, fy, ey, ex, mx, cfg["tau"], chunk=cfg["soft_chunk"])
         return C_soft_xy, C_soft_yx
 
@@ -145,9 +154,25 @@ class FMapNet(torch.nn.Module):
         """The unsupervised loss of one pair ``{"x": side, "y": side}`` and its terms."""
         x, y = batch["x"], batch["y"]
         fx, fy = self.features(x), self.features(y)
+        if y.get("partial"):
+            return self._partial_loss(fx, fy, x, y)
         C_xy, C_yx = self.fmaps(fx, fy, x, y)
         soft = (None, None)
         if self.loss_fn.weights["couple"]:
             soft = self.soft_fmaps(fx, fy, x, y)
         k = self.config["k"]
         return self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft)
+
+    def _partial_loss(self, fx: torch.Tensor, fy: torch.Tensor, x: Mapping, y: Mapping):
+        """The loss of a part ``y`` of a full ``x``: ``C_xy`` (full → part functions), its rank from
+        the area ratio (the part is prepared at its full shape's scale), and the part → full soft map."""
+        from ..fmap.partial import estimate_rank
+
+        if x.get("partial"):
+            raise ValueError(f"partial pairs put the part second: {x.get('name')!r} is a part")
+        k = self.config["k"]
+        C_xy = self.fmaps(fx, fy, x, y, both=False)
+        ratio = float(y["mass"].sum() / x["mass"].sum())
+        rank = estimate_rank(y["evals"][0, :k], x["evals"][0, :k], ratio)
+        soft = self.soft_fmaps(fx, fy, x, y, both=False) if self.loss_fn.weights["couple"] else None
+        return self.loss_fn.partial(C_xy, rank, soft, w_orth=self.w_partial_orth)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 
 __all__ = [
-    "orthogonality_loss", "laplacian_commutativity_loss", "bijectivity_loss",
+    "orthogonality_loss", "partial_orthogonality_loss", "laplacian_commutativity_loss", "bijectivity_loss",
     "descriptor_commutativity_loss", "coupling_loss", "dirichlet_loss", "FMapLoss",
 ]
 
@@ -31,6 +31,18 @@ def orthogonality_loss(C: torch.Tensor, reduction: str = "mean") -> torch.Tensor
     """``‖CᵀC − I‖²``: zero iff the map preserves the L² inner product (area-preserving)."""
     eye = torch.eye(C.shape[-1], dtype=C.dtype, device=C.device)
     return _reduce(_sqnorm(C.transpose(-1, -2) @ C - eye), reduction)
+
+
+def partial_orthogonality_loss(C: torch.Tensor, rank: int | torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """``‖C Cᵀ − diag(1, …, 1, 0, …, 0)‖²`` (``rank`` ones) for a map ``C`` ``[B, k_p, k_f]`` from a
+    full shape's functions to a part's (Rodolà et al. 2017): the part's first ``rank``
+    eigenfunctions have counterparts among the full shape's first ``k_f``, the others do not
+    (with ``rank ≈ k_f · area(part)/area(full)``, Weyl's law,
+    :func:`torchfmap.fmap.partial.estimate_rank`). ``rank``: an int or ``[B]``."""
+    k_p = C.shape[-2]
+    r = torch.as_tensor(rank, device=C.device).reshape(-1, 1)
+    target = torch.diag_embed((torch.arange(k_p, device=C.device)[None, :] < r).to(C.dtype))
+    return _reduce(_sqnorm(C @ C.transpose(-1, -2) - target), reduction)
 
 
 def laplacian_commutativity_loss(C: torch.Tensor, evals_x: torch.Tensor, evals_y: torch.Tensor, reduction: str = "mean",
@@ -111,4 +123,16 @@ class FMapLoss(torch.nn.Module):
         if w["couple"] and C_soft_xy is not None:
             terms["couple"] = coupling_loss(C_xy, C_soft_xy) + (coupling_loss(C_yx, C_soft_yx) if C_soft_yx is not None else 0.0)
         total = sum((w[k] * v for k, v in terms.items()), C_xy.new_zeros(()))
+        return total, {k: v.detach() for k, v in terms.items()}
+
+    def partial(self, C_xy, rank, C_soft_xy=None, w_orth: float = 1.0):
+        """The loss of a pair whose ``y`` is a part of a full ``x``: only what stays true for a part,
+        ``w_orth ·`` :func:`partial_orthogonality_loss` of ``C_xy`` ``[B, k_p, k_f]`` and the
+        coupling of ``C_xy`` with the part → full soft map (bijectivity, and the map from the part's
+        functions, have no meaning there); returns ``(total, {name: value})``."""
+        terms = {"partial_orth": partial_orthogonality_loss(C_xy, rank)}
+        weights = {"partial_orth": w_orth, "couple": self.weights["couple"]}
+        if weights["couple"] and C_soft_xy is not None:
+            terms["couple"] = coupling_loss(C_xy, C_soft_xy)
+        total = sum((weights[k] * v for k, v in terms.items()), C_xy.new_zeros(()))
         return total, {k: v.detach() for k, v in terms.items()}

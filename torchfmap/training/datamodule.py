@@ -44,17 +44,21 @@ __all__ = ["PairDataModule", "PairDataset", "collate_pair", "prepare_shape", "sy
 
 
 # --------------------------------------------------------------------------------- precomputation
-def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None) -> PreparedShape:
+def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None,
+                  full: str | None = None) -> PreparedShape:
     """Compute and cache everything training needs for the shape file ``path`` (idempotent):
     ``k_eig`` eigenpairs, the gradient operators and (if ``n_wks``) the WKS input, of the
-    normalised shape (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
-    shape = PreparedShape(load_shape(path), cache_dir=directory)
+    normalised shape (:class:`~torchfmap.prepared.PreparedShape`). ``full``: ``path`` is a part
+    of this shape file, prepared at its scale and with its WKS energy grid
+    (:meth:`~torchfmap.prepared.PreparedShape.wks_input`). Returns the prepared shape."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
+        ref = None if full is None else PreparedShape(load_shape(full), cache_dir=directory)
+        shape = PreparedShape(load_shape(path), cache_dir=directory, scale=None if ref is None else ref.scale)
         shape.basis_arrays(k_eig)
         shape.gradient_arrays()
         if n_wks:
-            shape.wks_input(n_wks, k_eig)
+            shape.wks_input(n_wks, k_eig, ref)
     return shape
 
 
@@ -68,17 +72,29 @@ def _prepare_star(args: tuple) -> str:
     return args[0]
 
 
-def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None, progress: bool = True) -> None:
-    """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1)."""
+def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None,
+                 progress: bool = True, fulls: Mapping[str, str] | None = None) -> None:
+    """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1);
+    ``fulls``: part path → the file of its full shape (see :func:`prepare_shape`)."""
     from tqdm.auto import tqdm
 
-    todo = [p for p in paths
-            if not PreparedShape(load_shape(p, validate=False), cache_dir=directory).in_cache(k_eig, gradients=True, wks=n_wks)]
+    fulls = dict(fulls or {})
+    # The full shapes first: a part's preparation reads its full shape's basis.
+    paths = sorted(paths, key=lambda p: p in fulls)
+
+    def cached(p: str) -> bool:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            ref = PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory) if p in fulls else None
+            shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale)
+        return shape.in_cache(k_eig, gradients=True, wks=n_wks, reference=ref)
+
+    todo = [p for p in paths if not cached(p)]
     if not todo:
         return
     desc = f"precomputing operators (k_eig={k_eig}{', wks' if n_wks else ''})"
     bar = tqdm(total=len(todo), desc=desc, disable=not progress, dynamic_ncols=True)
-    jobs = [(p, k_eig, n_wks, directory) for p in todo]
+    jobs = [(p, k_eig, n_wks, directory, fulls.get(p)) for p in todo]
     if num_workers <= 1 or len(todo) == 1:
         for job in jobs:
             _prepare_star(job)
@@ -143,6 +159,42 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
                 raise error
         save_shape(new, out)
     return out
+
+
+def _to_core(shape: PreparedShape, corr: np.ndarray) -> np.ndarray:
+    """Ground-truth vertex indices of the file (``-1``: none) as indices of the prepared shape."""
+    corr = np.asarray(corr, dtype=np.int64)
+    return np.where(corr >= 0, shape.to_core[np.maximum(corr, 0)], -1).astype(np.int64)
+
+
+def part_file(path: str | os.PathLike, kind: str, seed: int = 0) -> tuple[Path, np.ndarray]:
+    """``(file, kept)``: a random part of the shape file ``path``
+    (:func:`torchfmap.data.partial.random_part`, kinds :data:`~torchfmap.data.partial.PARTS`),
+    generated once into ``cache_dir()/parts`` (keyed by the file's content, kind and seed) and
+    reused; ``kept`` ``[n_part]``: the original index of each part vertex."""
+    from ..data.partial import random_part
+    from ..shape import save_shape
+
+    path = Path(path)
+    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+    out = cache_dir() / "parts" / f"{path.stem}-{digest}-{kind}{int(seed)}.ply"
+    kept_file = out.with_suffix(".kept.npy")
+    if not (out.exists() and kept_file.exists()):
+        part = random_part(load_shape(path), kind, seed=int(seed))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = kept_file.with_name(f".{kept_file.name}.{os.getpid()}.tmp.npy")
+        np.save(tmp, part.kept)
+        os.replace(tmp, kept_file)
+        save_shape(part.shape, out)  # last: its presence says the pair of files is complete
+    return out, np.load(kept_file)
+
+
+def part_ground_truth(corr: np.ndarray, kept: np.ndarray, n_verts: int) -> np.ndarray:
+    """The ground-truth rows ``corr`` ``[p]`` of a shape with ``n_verts`` vertices, re-indexed to
+    its part (``kept``): the part's vertex for each row, ``-1`` where the row's vertex was removed."""
+    inv = np.full(n_verts, -1, dtype=np.int64)
+    inv[kept] = np.arange(kept.size)
+    return inv[np.asarray(corr, dtype=np.int64)]
 
 
 # ---------------------------------------------------------------------------------- the datasets
@@ -259,6 +311,7 @@ class PairDataset(Dataset):
             "evecs": rec["evecs"],
             "gradX": rec["gradX"],
             "gradY": rec["gradY"],
+            "partial": rec.get("partial", False),
         }
         if self.with_gt:
             side["faces"] = rec["faces"]
@@ -299,6 +352,13 @@ class PairDataModule(L.LightningDataModule):
             in each (as shape ``<name>~<kind>``, paired with every other training shape and
             variant), so that the model does not learn one mesher's triangulation. Validation
             stays on the shapes as given.
+        partial: kinds of :data:`~torchfmap.data.partial.PARTS` (learned partial matching): every
+            training shape also gives one random part of each kind (as shape ``<name>~<kind>``,
+            prepared at its full shape's scale, so that it keeps its area fraction), and each part
+            is paired, as ``y``, with every other full training shape as ``x``; such pairs carry
+            ``y["partial"] = True`` and train the partial loss. Validation then uses parts of the
+            validation shapes (ground truth on the part's remaining vertices, ``-1`` elsewhere).
+        full_pairs: with ``partial``, keep the full-to-full pairs in training too.
         num_workers: processes computing the operators (``≤ 1``: in this process).
         seed: seed of the validation pair subset.
         progress: show the precomputation progress bar.
@@ -318,6 +378,8 @@ class PairDataModule(L.LightningDataModule):
         n_wks: int = 128,
         augment: Mapping[str, Any] | None = None,
         discretizations: Sequence[str] = (),
+        partial: Sequence[str] = (),
+        full_pairs: bool = True,
         num_workers: int = 1,
         seed: int = 0,
         progress: bool = True,
@@ -334,12 +396,20 @@ class PairDataModule(L.LightningDataModule):
         self.discretizations = list(discretizations or ())
         for kind in self.discretizations:
             _check_discretization(kind)
+        from ..data.partial import PARTS
+
+        self.partial = list(partial or ())
+        for kind in self.partial:
+            if kind not in PARTS:
+                raise ValueError(f"unknown part kind {kind!r} (expected one of {', '.join(PARTS)})")
+        self.full_pairs = bool(full_pairs)
         self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
         self.dtype = getattr(torch, dtype)
         self.store: dict[str, dict[str, Any]] = {}
         self.train_names: list[str] = []
         self.val_names: list[str] = []
         self.val_pairs: list[tuple[str, str]] = []
+        self.parts: dict[str, str] = {}  # part name -> the full shape it was cut from
 
     # ------------------------------------------------------------------ names and files
     @property
@@ -389,7 +459,15 @@ class PairDataModule(L.LightningDataModule):
         names = list(dict.fromkeys(train + val))
         paths = [str(ds.files[n]) for n in names]
         paths += [str(discretization_file(ds.files[n], kind)) for n in train for kind in self.discretizations]
-        _prepare_all(paths, self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None, self.progress)
+        fulls = {}
+        for n in (train + val if self.partial else []):
+            for j, kind in enumerate(self.partial):
+                fulls[str(part_file(ds.files[n], kind, self._part_seed(n, j))[0])] = str(ds.files[n])
+        _prepare_all(paths + list(fulls), self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None,
+                     self.progress, fulls)
+
+    def _part_seed(self, name: str, j: int) -> int:
+        return int(hashlib.sha1(f"{name}/{j}/{self.seed}".encode()).hexdigest()[:8], 16)
 
     def setup(self, stage: str | None = None) -> None:
         if self.store:
@@ -404,16 +482,31 @@ class PairDataModule(L.LightningDataModule):
             for kind in self.discretizations:
                 variants.append(f"{name}~{kind}")
                 self.store[variants[-1]] = self._load(load_shape(discretization_file(ds.files[name], kind)), None)
+        for name in dict.fromkeys(self.train_names + self.val_names if self.partial else []):
+            item = ds[name]
+            for j, kind in enumerate(self.partial):
+                file, kept = part_file(ds.files[name], kind, self._part_seed(name, j))
+                corr = None if item["corr"] is None else part_ground_truth(item["corr"], kept, item["shape"].n_verts)
+                self.store[f"{name}~{kind}"] = self._load(load_shape(file), corr, full=item["shape"])
+                self.parts[f"{name}~{kind}"] = name
         self.train_names += variants
-        all_val = [(a, b) for a in self.val_names for b in self.val_names if a != b]
+        if self.partial:
+            val_parts = [p for p, n in self.parts.items() if n in set(self.val_names)]
+            all_val = [(a, p) for a in self.val_names for p in val_parts if self.parts[p] != a]
+        else:
+            all_val = [(a, b) for a in self.val_names for b in self.val_names if a != b]
         if self.n_val_pairs is not None and self.n_val_pairs < len(all_val):
             rng = random.Random(self.seed)
             all_val = sorted(rng.sample(all_val, int(self.n_val_pairs)))
         self.val_pairs = all_val
 
-    def _load(self, raw: Any, corr: np.ndarray | None) -> dict[str, Any]:
-        """One prepared shape (and its ground-truth rows) as tensors (computing what the cache lacks)."""
-        shape = PreparedShape(raw)
+    def _load(self, raw: Any, corr: np.ndarray | None, full: Any = None) -> dict[str, Any]:
+        """One prepared shape (and its ground-truth rows) as tensors (computing what the cache lacks);
+        ``full``: ``raw`` is a part of this shape (see :func:`prepare_shape`)."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            ref = None if full is None else PreparedShape(full)
+        shape = PreparedShape(raw, scale=None if ref is None else ref.scale)
         n_wks = self.n_wks if self.uses_wks else None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
@@ -422,11 +515,13 @@ class PairDataModule(L.LightningDataModule):
             "verts": torch.as_tensor(shape.verts, dtype=self.dtype),
             "faces": None if shape.faces is None else torch.as_tensor(shape.faces),
             "mass": ops.mass, "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY,
-            "corr": None if corr is None else torch.as_tensor(corr, dtype=torch.int64),
+            # Ground truth indexes the file's vertices; cleaning (a merged duplicate) may re-index them.
+            "corr": None if corr is None else torch.as_tensor(_to_core(shape, corr)),
             "norm_center": torch.as_tensor(shape.center), "norm_scale": float(shape.scale),
+            "partial": full is not None,
         }
         if n_wks:
-            rec["wks"] = shape.wks_input(n_wks, self.k_eig).to(self.dtype)
+            rec["wks"] = shape.wks_input(n_wks, self.k_eig, ref).to(self.dtype)
         return rec
 
     def val_rows(self) -> np.ndarray | None:
@@ -439,7 +534,11 @@ class PairDataModule(L.LightningDataModule):
         return np.unique(np.linspace(0, p - 1, int(self.val_points)).round().astype(np.int64))
 
     def train_dataset(self) -> PairDataset:
-        pairs = [(a, b) for a in self.train_names for b in self.train_names if a != b]
+        pairs = []
+        if self.full_pairs or not self.partial:
+            pairs = [(a, b) for a in self.train_names for b in self.train_names if a != b]
+        train = set(self.train_names)
+        pairs += [(a, p) for p, n in self.parts.items() if n in train for a in self.train_names if a.split("~")[0] != n]
         return PairDataset(self.store, pairs, self.input, self.augment)
 
     def val_dataset(self) -> PairDataset:

@@ -29,7 +29,8 @@ class FMapModule(FMapNet, L.LightningModule):
 
     Args:
         input, n_wks, k_eig, network, width, n_blocks, out_channels, dropout, n_layers, k, lam,
-            mask, w_bij, w_orth, w_lap, w_couple, tau, n_soft, soft_chunk, up_axis, lap_mask: the model
+            mask, w_bij, w_orth, w_lap, w_couple, tau, n_soft, soft_chunk, up_axis, lap_mask,
+            w_partial_orth: the model
             (see :class:`~torchfmap.nn.FMapNet`).
         lr, weight_decay: Adam; scheduler: ``"cosine"`` (to ``lr · lr_min_factor`` at the last
             step), ``"step"`` (× ``gamma`` every ``step_size`` steps) or ``"none"``.
@@ -64,13 +65,15 @@ class FMapModule(FMapNet, L.LightningModule):
         gamma: float = 0.5,
         up_axis: str = "z",
         lap_mask: str = "difference",
+        w_partial_orth: float = 1.0,
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
         super().__init__(input=input, n_wks=n_wks, k_eig=k_eig, network=network, width=width, n_blocks=n_blocks,
                          out_channels=out_channels, dropout=dropout, n_layers=n_layers, k=k, lam=lam, mask=mask,
                          w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, tau=tau, n_soft=n_soft,
-                         soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask)
+                         soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask,
+                         w_partial_orth=w_partial_orth)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0
@@ -120,7 +123,9 @@ class FMapModule(FMapNet, L.LightningModule):
         x, y = batch["x"], batch["y"]
         p2p_yx = self.pointmap(batch).cpu().numpy()
         geo = self._geodesics_of(x)
-        err = evaluate_pairs({x["name"]: (None, geo)}, [(x["name"], p2p_yx, y["corr"].cpu().numpy(), x["corr"].cpu().numpy())])[0]
+        cy, cx = y["corr"].cpu().numpy(), x["corr"].cpu().numpy()
+        keep = cy >= 0  # a part's ground truth marks the rows whose vertex was removed with -1
+        err = evaluate_pairs({x["name"]: (None, geo)}, [(x["name"], p2p_yx, cy[keep], cx[keep])])[0]
         value = 100.0 * float(np.mean(err))
         self.log("val/geo_err", value, on_step=False, on_epoch=True, prog_bar=True, batch_size=1, sync_dist=True)
         return value

@@ -3,8 +3,9 @@
 A configuration is a YAML mapping with the sections ``data`` (:class:`PairDataModule` arguments),
 ``model`` (:class:`FMapModule` arguments) and ``trainer`` (Lightning ``Trainer`` arguments, plus
 ``progress_bar_refresh``), and the top-level keys ``name``, ``seed``, ``out``, ``threads`` (torch
-intra-op threads, ``null`` for torch's default) and ``validate_before`` (validate the untrained
-network first, for a step-0 error). ``trainer.strategy`` is a Lightning strategy name
+intra-op threads, ``null`` for torch's default), ``validate_before`` (validate the untrained
+network first, for a step-0 error) and ``init`` (start from the weights of a shipped model, e.g.
+``pretrained``, or a checkpoint: fine-tuning; ignored when resuming). ``trainer.strategy`` is a Lightning strategy name
 (``auto``, ``ddp``, ``ddp_spawn``, …) or a mapping ``{name: ddp, process_group_backend: gloo, …}``
 passed to that strategy's class.
 """
@@ -181,6 +182,12 @@ def fit(cfg: Mapping[str, Any], out: str | os.PathLike | None = None, resume: st
         say(f"resuming from {ckpt_path}")
     elif resume == "auto":
         say(f"no checkpoint in {out}: starting from scratch")
+    if cfg.get("init") and not ckpt_path:
+        # Fine-tuning: the weights of a shipped model or checkpoint, the optimiser and schedule fresh.
+        from ..learned import load_model
+
+        module.load_state_dict(load_model(cfg["init"]).state_dict())
+        say(f"weights from {cfg['init']}")
     initial = None
     if cfg.get("validate_before") and not ckpt_path:
         res = trainer.validate(module, datamodule=dm, verbose=False)
