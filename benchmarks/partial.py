@@ -96,7 +96,7 @@ def run_partial(X: PreparedShape, Y: PreparedShape, args, net=None):
     cand = None if args.candidates == "none" else args.candidates
     return match_partial(by, bx, dy, dx, stiffness_full=W, verts_part=Y.verts, faces_part=Y.faces,
                          verts_full=X.verts, faces_full=X.faces, k_init=args.k_init, k_final=args.k_final,
-                         candidates=cand)
+                         candidates=cand, wks_candidates=net is not None)
 
 
 def main() -> None:

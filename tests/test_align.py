@@ -170,15 +170,24 @@ def test_trimmed_icp_with_partial_overlap(body12k):
     assert rotation_angle(plain.R, R) > 1e-2  # the missed part pulls plain ICP away
 
 
-def test_multistart_finds_150_degrees(make_bumpy_sphere):
+def test_multistart_finds_large_rotations(make_bumpy_sphere):
+    """Rotations of 150-170 degrees: 24 starts find every one; a single start from the identity
+    misses some (which ones depends on the bumps' floating-point details, so the test asks for at
+    least one) and is never better."""
     s = make_bumpy_sphere(4)
-    R, t = _axis_angle([1, -1, 2], 150.0), np.array([1.0, 2.0, 3.0])
-    target = s.verts @ R.T + t
-    single = register_rigid(s.verts, target, n_starts=1)
-    assert rotation_angle(single.R, R) > 0.5
-    multi = register_rigid(s.verts, target, n_starts=24)
-    assert rotation_angle(multi.R, R) < 1e-6 and multi.start > 0
-    assert multi.start_rms[multi.start] < 0.99 * multi.start_rms[0]
+    t = np.array([1.0, 2.0, 3.0])
+    missed = 0
+    for axis, angle in (([1, -1, 2], 150.0), ([0, 1, 0], 170.0), ([1, 1, 0], 160.0), ([2, 0, -1], 165.0)):
+        R = _axis_angle(axis, angle)
+        target = s.verts @ R.T + t
+        single = register_rigid(s.verts, target, n_starts=1)
+        multi = register_rigid(s.verts, target, n_starts=24)
+        assert rotation_angle(multi.R, R) < 1e-6, (axis, angle)
+        assert multi.rms <= single.rms + 1e-9
+        if rotation_angle(single.R, R) > 0.5:
+            missed += 1
+            assert multi.start > 0 and multi.start_rms[multi.start] < 0.99 * multi.start_rms[0]
+    assert missed >= 1
 
 
 def test_icp_with_scale(make_bumpy_sphere):

@@ -126,3 +126,27 @@ def test_adaptation_repairs_a_point_cloud_pair(faust_dir: Path):
     e_plain, e_adapted = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p_s2t, ca, cb)])[0].mean() for r in (plain, adapted))
     assert adapted.method == "adapted" and adapted.scores["adapted"] < adapted.scores["model"]
     assert e_plain > 0.08 and e_adapted < 0.5 * e_plain, (e_plain, e_adapted)
+
+
+@pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_partial.ckpt").exists(), reason="no shipped partial model in this build")
+def test_pretrained_partial_from_the_command_line(faust_dir: Path, tmp_path: Path):
+    """``torchfmap match PART FULL --partial --model pretrained_partial``: 090 cut by the partial
+    benchmark's plane (35.8 % of the area removed) onto 091: measured 1.85 (×100, exact, 300
+    points), against 5.04 for the classical partial path and 11.78 for the un-fine-tuned model."""
+    from torchfmap.cli import main
+    from torchfmap.data.partial import random_part
+    from torchfmap.training.datamodule import part_ground_truth
+
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_090", "tr_reg_091"))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in ("tr_reg_090", "tr_reg_091"))
+    part = random_part(sa, "cut", seed=1901)
+    tfm.save_shape(part.shape, tmp_path / "part.off")
+    out = tmp_path / "map.txt"
+    assert main(["match", str(tmp_path / "part.off"), str(faust_dir / "off" / "tr_reg_091.off"), "-o", str(out),
+                 "--partial", "--model", "pretrained_partial"]) == 0
+    p2p = np.loadtxt(out, dtype=np.int64)
+    assert p2p.shape == (part.shape.n_verts,)
+    rows = part_ground_truth(ca, part.kept, sa.n_verts)
+    keep = rows >= 0
+    err = evaluate_pairs({0: (sb, None)}, [(0, p2p, rows[keep], cb[keep])])[0].mean()
+    assert err < 0.04, err

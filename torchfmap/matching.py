@@ -64,9 +64,12 @@ class MatchResult:
             ``a_source = C a_target``; it is ``Φ_s⁺ Π Φ_t`` of the point map after refinement.
         method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept;
             ``"adapted"`` when test-time fine-tuning gave the kept map); ``"partial"`` or
-            ``"partial-model"`` with ``partial=True``.
+            ``"partial-model"`` with ``partial=True`` (with a model, ``"partial"`` when one of the
+            WKS candidates beat the network's features).
         timings: seconds per stage.
-        scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared.
+        scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (with a model and
+            ``partial=True``: each candidate's metric distortion + orientation score,
+            :func:`~torchfmap.fmap.partial.candidate_score`).
         membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
             the source covers (``fmap_t2s`` is then ``[k_source, k_target]``, rectangular).
     """
@@ -223,10 +226,15 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     with torch_threads(1):
         res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
                             verts_full=X.verts, faces_full=X.faces, k_init=k_init, k_final=k_final,
-                            step=int(o["step"]), refine=zoom)
+                            step=int(o["step"]), refine=zoom, wks_candidates=net is not None)
     tick("partial")
+    # With a model, the WKS candidates compete (match_partial's wks_candidates): say which one won.
+    cands = getattr(res, "candidates", None) or []
+    won = min(cands, key=lambda c: c["score"]) if len(cands) > 1 else {"first": None}
     out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu(),
-                      "partial" if net is None else "partial-model", tick.timings)
+                      "partial-model" if net is not None and won["first"] is None else "partial", tick.timings)
+    if len(cands) > 1:
+        out.scores = {("model" if c["first"] is None else f"wks{c['first']}/k{c['k_init']}"): c["score"] for c in cands}
     out.membership = res.membership.detach().cpu().numpy()
     return out
 

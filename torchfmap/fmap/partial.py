@@ -638,7 +638,7 @@ AUTO_CANDIDATES: tuple[tuple[int | None, int | None], ...] = ((None, None), (30,
 
 def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: torch.Tensor, *,
                   candidates: str | tuple | list | None = "auto", n_score_samples: int = 30,
-                  w_orientation_score: float = 0.1, **kwargs) -> PartialResult:
+                  w_orientation_score: float = 0.1, wks_candidates: bool = False, **kwargs) -> PartialResult:
     """Match a part Y to a full shape X: for each part vertex, its full vertex.
 
     Runs the solve + partial ZoomOut of :func:`_match_partial_one` (all its keyword arguments
@@ -659,6 +659,10 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
             ``partial_wks(basis_part, basis_full)`` and no ``orient_ops``/``dcomm_ops`` are given
             (else the descriptors given), and selection
             needs both meshes (else one solve).
+        wks_candidates: with other features (a network's), also run the WKS candidates
+            (``candidates="auto"``: the given features' solve and two solves on
+            :func:`partial_wks` at ``k_init`` 30, from its 40th and 60th energies), so that the
+            selection can fall back on the classical descriptors where the features mislead.
         n_score_samples: farthest-point samples of the part for the distortion.
         w_orientation_score: weight of the orientation term in the score.
 
@@ -684,12 +688,18 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
                       and torch.allclose(ref_part.to(desc_part), desc_part, rtol=1e-6, atol=1e-9))
         except Exception:  # bases too small for the WKS grid: keep the descriptors given
             wks_ok = False
-    if auto and not wks_ok:  # other features (a network's): the single solve they were tuned for
+    if auto and not wks_ok and not wks_candidates:  # other features (a network's): the single solve they were tuned for
         return _match_partial_one(basis_part, basis_full, desc_part, desc_full, k_init=k_given, **kwargs)
+    if auto and not wks_ok:
+        # partial_wks's default energies (which the given features replace) and the upper ones;
+        # the low-energy candidate at k_init 40 is left out: on FAUST_r cuts it scored best
+        # while wrong against a network's better map (081 -> 082: 0.066 for an error of 24.6
+        # against 0.103 for 17.9).
+        specs = [(None, None), (None, 40), (30, 60)]
     seen, runs = set(), []
     for k_init, first in specs:
         k_init = k_given if k_init is None else int(k_init)
-        first = first if wks_ok else None
+        first = first if wks_ok or (wks_candidates and not given_ops) else None
         if (k_init, first) not in seen:
             seen.add((k_init, first))
             runs.append((k_init, first))
