@@ -510,7 +510,8 @@ def cmd_match(args: argparse.Namespace) -> int:
         print(f"  partial: the source covers about {100 * float(np.mean(res.membership > 0.5)):.0f} % of the target's "
               "vertices (estimated region)")
     if res.scores:
-        print("  candidates (||C^T C - I||, smaller is kept): "
+        what = "metric distortion + orientation" if res.membership is not None else "||C^T C - I||"
+        print(f"  candidates ({what}, smaller is kept): "
               + ", ".join(f"{k} {v:.3f}" for k, v in res.scores.items()) + f" -> kept {res.method}")
     t0 = time.perf_counter()
     _write_map(args.output, res.p2p_s2t)
