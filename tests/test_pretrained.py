@@ -134,8 +134,7 @@ def test_pretrained_partial_from_the_command_line(faust_dir: Path, tmp_path: Pat
     benchmark's plane (35.8 % of the area removed) onto 091: measured 1.85 (×100, exact, 300
     points), against 5.04 for the classical partial path and 11.78 for the un-fine-tuned model."""
     from torchfmap.cli import main
-    from torchfmap.data.partial import random_part
-    from torchfmap.training.datamodule import part_ground_truth
+    from torchfmap.data.partial import part_ground_truth, random_part
 
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_090", "tr_reg_091"))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in ("tr_reg_090", "tr_reg_091"))

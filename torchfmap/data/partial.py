@@ -19,7 +19,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from ..shape import Shape, _edge_counts
 
-__all__ = ["PARTS", "PartialShape", "holes", "plane_cut", "random_part", "submesh"]
+__all__ = ["PARTS", "PartialShape", "check_part_kind", "holes", "part_ground_truth", "plane_cut", "random_part", "submesh"]
 
 #: Kinds of part :func:`random_part` draws.
 PARTS = ("cut", "holes")
@@ -230,12 +230,25 @@ def holes(shape: Shape, n_holes: int, fraction: float, seed: int = 0, tol: float
     return _closest_fit(shape, scores(), fraction, tol)
 
 
+def check_part_kind(kind: str) -> None:
+    """Refuse, with a ``ValueError`` naming it, a kind of part that is not one of :data:`PARTS`."""
+    if kind not in PARTS:
+        raise ValueError(f"unknown part kind {kind!r} (expected one of {', '.join(PARTS)})")
+
+
 def random_part(shape: Shape, kind: str, seed: int = 0) -> PartialShape:
     """A random part of the kinds the partial benchmark and partial training use: ``"cut"``, a
     plane removing 25–40 % of the area; ``"holes"``, 3–6 discs removing 10–25 % (drawn from ``seed``)."""
-    if kind not in PARTS:
-        raise ValueError(f"unknown part kind {kind!r} (expected one of {', '.join(PARTS)})")
+    check_part_kind(kind)
     rng = np.random.default_rng(seed)
     if kind == "cut":
         return plane_cut(shape, float(rng.uniform(0.25, 0.40)), seed=seed)
     return holes(shape, int(rng.integers(3, 7)), float(rng.uniform(0.10, 0.25)), seed=seed)
+
+
+def part_ground_truth(corr: np.ndarray, kept: np.ndarray, n_verts: int) -> np.ndarray:
+    """The ground-truth rows ``corr`` ``[p]`` of a shape with ``n_verts`` vertices, re-indexed to
+    its part (``kept``): the part's vertex for each row, ``-1`` where the row's vertex was removed."""
+    inv = np.full(n_verts, -1, dtype=np.int64)
+    inv[kept] = np.arange(kept.size)
+    return inv[np.asarray(corr, dtype=np.int64)]

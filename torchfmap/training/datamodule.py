@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..cache import cache_dir
 from ..data.datasets import ShapeDataset, faust_split, names_in_range
+from ..data.partial import check_part_kind, part_ground_truth, random_part
 from ..features import axis_index, batch_side, input_channels, input_features, random_rotation
 from ..prepared import PreparedShape
 from ..shape import load_shape
@@ -129,6 +130,13 @@ def _check_discretization(kind: str) -> None:
         raise ValueError(f"unknown discretization {kind!r} (expected one of {', '.join(DISCRETIZATIONS)})")
 
 
+def _derived_file(path: Path, folder: str, tag: str) -> Path:
+    """Where a shape generated from the file ``path`` lives: ``cache_dir()/folder``, keyed by the
+    file's content and ``tag``."""
+    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+    return cache_dir() / folder / f"{path.stem}-{digest}-{tag}.ply"
+
+
 def discretization_file(path: str | os.PathLike, kind: str) -> Path:
     """The shape file ``path`` in another discretisation (one of :data:`DISCRETIZATIONS`: quadric
     decimation to half the faces, midpoint subdivision, both, or the vertices alone as a point
@@ -140,8 +148,7 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
 
     _check_discretization(kind)
     path = Path(path)
-    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
-    out = cache_dir() / "discretizations" / f"{path.stem}-{digest}-{kind.replace('+', '_')}.ply"
+    out = _derived_file(path, "discretizations", kind.replace("+", "_"))
     if not out.exists():
         shape = load_shape(path)
         if kind == "pointcloud":
@@ -172,12 +179,10 @@ def part_file(path: str | os.PathLike, kind: str, seed: int = 0) -> tuple[Path, 
     (:func:`torchfmap.data.partial.random_part`, kinds :data:`~torchfmap.data.partial.PARTS`),
     generated once into ``cache_dir()/parts`` (keyed by the file's content, kind and seed) and
     reused; ``kept`` ``[n_part]``: the original index of each part vertex."""
-    from ..data.partial import random_part
     from ..shape import save_shape
 
     path = Path(path)
-    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
-    out = cache_dir() / "parts" / f"{path.stem}-{digest}-{kind}{int(seed)}.ply"
+    out = _derived_file(path, "parts", f"{kind}{int(seed)}")
     kept_file = out.with_suffix(".kept.npy")
     if not (out.exists() and kept_file.exists()):
         part = random_part(load_shape(path), kind, seed=int(seed))
@@ -187,14 +192,6 @@ def part_file(path: str | os.PathLike, kind: str, seed: int = 0) -> tuple[Path, 
         os.replace(tmp, kept_file)
         save_shape(part.shape, out)  # last: its presence says the pair of files is complete
     return out, np.load(kept_file)
-
-
-def part_ground_truth(corr: np.ndarray, kept: np.ndarray, n_verts: int) -> np.ndarray:
-    """The ground-truth rows ``corr`` ``[p]`` of a shape with ``n_verts`` vertices, re-indexed to
-    its part (``kept``): the part's vertex for each row, ``-1`` where the row's vertex was removed."""
-    inv = np.full(n_verts, -1, dtype=np.int64)
-    inv[kept] = np.arange(kept.size)
-    return inv[np.asarray(corr, dtype=np.int64)]
 
 
 # ---------------------------------------------------------------------------------- the datasets
@@ -396,12 +393,9 @@ class PairDataModule(L.LightningDataModule):
         self.discretizations = list(discretizations or ())
         for kind in self.discretizations:
             _check_discretization(kind)
-        from ..data.partial import PARTS
-
         self.partial = list(partial or ())
         for kind in self.partial:
-            if kind not in PARTS:
-                raise ValueError(f"unknown part kind {kind!r} (expected one of {', '.join(PARTS)})")
+            check_part_kind(kind)
         self.full_pairs = bool(full_pairs)
         self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
         self.dtype = getattr(torch, dtype)
@@ -474,21 +468,23 @@ class PairDataModule(L.LightningDataModule):
             return
         ds = self._shape_dataset()
         self.train_names, self.val_names = self._split(ds)
+        prepared = {}
         for name in dict.fromkeys(self.train_names + self.val_names):
             item = ds[name]
-            self.store[name] = self._load(item["shape"], item["corr"])
+            prepared[name] = PreparedShape(item["shape"])
+            self.store[name] = self._load(prepared[name], item["corr"])
+            for j, kind in enumerate(self.partial):
+                file, kept = part_file(ds.files[name], kind, self._part_seed(name, j))
+                corr = None if item["corr"] is None else part_ground_truth(item["corr"], kept, item["shape"].n_verts)
+                part = PreparedShape(load_shape(file), scale=prepared[name].scale)
+                self.store[f"{name}~{kind}"] = self._load(part, corr, full=prepared[name])
+                self.parts[f"{name}~{kind}"] = name
         variants = []
         for name in self.train_names:
             for kind in self.discretizations:
                 variants.append(f"{name}~{kind}")
-                self.store[variants[-1]] = self._load(load_shape(discretization_file(ds.files[name], kind)), None)
-        for name in dict.fromkeys(self.train_names + self.val_names if self.partial else []):
-            item = ds[name]
-            for j, kind in enumerate(self.partial):
-                file, kept = part_file(ds.files[name], kind, self._part_seed(name, j))
-                corr = None if item["corr"] is None else part_ground_truth(item["corr"], kept, item["shape"].n_verts)
-                self.store[f"{name}~{kind}"] = self._load(load_shape(file), corr, full=item["shape"])
-                self.parts[f"{name}~{kind}"] = name
+                self.store[variants[-1]] = self._load(PreparedShape(load_shape(discretization_file(ds.files[name], kind))),
+                                                      None)
         self.train_names += variants
         if self.partial:
             val_parts = [p for p, n in self.parts.items() if n in set(self.val_names)]
@@ -500,13 +496,10 @@ class PairDataModule(L.LightningDataModule):
             all_val = sorted(rng.sample(all_val, int(self.n_val_pairs)))
         self.val_pairs = all_val
 
-    def _load(self, raw: Any, corr: np.ndarray | None, full: Any = None) -> dict[str, Any]:
+    def _load(self, shape: PreparedShape, corr: np.ndarray | None,
+              full: PreparedShape | None = None) -> dict[str, Any]:
         """One prepared shape (and its ground-truth rows) as tensors (computing what the cache lacks);
-        ``full``: ``raw`` is a part of this shape (see :func:`prepare_shape`)."""
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            ref = None if full is None else PreparedShape(full)
-        shape = PreparedShape(raw, scale=None if ref is None else ref.scale)
+        ``full``: ``shape`` is a part of this shape, prepared at its scale (see :func:`prepare_shape`)."""
         n_wks = self.n_wks if self.uses_wks else None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
@@ -521,7 +514,7 @@ class PairDataModule(L.LightningDataModule):
             "partial": full is not None,
         }
         if n_wks:
-            rec["wks"] = shape.wks_input(n_wks, self.k_eig, ref).to(self.dtype)
+            rec["wks"] = shape.wks_input(n_wks, self.k_eig, full).to(self.dtype)
         return rec
 
     def val_rows(self) -> np.ndarray | None:
