@@ -15,8 +15,9 @@ the whole of ``b``:
   boundary-weighted descriptor, commutativity and orientation terms, partial ZoomOut 30 → 100, by
   default 3 candidates (``k_init``, WKS energy range) selected by metric distortion + orientation
   (``--candidates none``: the single solve);
-- with ``--model``: ``partial (<model>)``, the same solve driven by each network's per-vertex
-  features (the part's WKS input on ``b``'s energy grid, as ``torchfmap match --partial --model`` does);
+- with ``--model``: ``partial (<model>)``, ``torchfmap.match(part, b, partial=True, model=...)``:
+  the same solve driven by each network's per-vertex features (the part's WKS input on ``b``'s
+  energy grid), against two WKS solves, as ``torchfmap match --partial --model`` runs it;
 - ``whole a (ref.)``: the uncut ``a`` matched to ``b`` by the full pipeline, read on the part's
   vertices: what the pair allows without partiality (a pair the full pipeline gets wrong whole is
   hard for the partial path too).
@@ -43,7 +44,7 @@ import torch
 
 import torchfmap as tfm
 from torchfmap.data.datasets import read_vts
-from torchfmap.data.partial import random_part
+from torchfmap.data.partial import part_ground_truth, random_part
 from torchfmap.eval import GeodesicDistances, geodesic_error
 from torchfmap.fmap.partial import match_partial, partial_wks
 from torchfmap.prepared import PreparedShape, ensure_bases
@@ -70,33 +71,23 @@ def choose_pairs(n: int) -> list[tuple[int, int]]:
 
 def ground_truth(kept: np.ndarray, vts_a: np.ndarray, vts_b: np.ndarray, n_a: int) -> tuple[np.ndarray, np.ndarray]:
     """``(part vertices, b vertices)``: the rows of the .vts files whose a-vertex the part kept."""
-    inv = np.full(n_a, -1, dtype=np.int64)
-    inv[kept] = np.arange(kept.size)
-    rows = np.flatnonzero(inv[vts_a] >= 0)
-    return inv[vts_a[rows]], vts_b[rows]
+    part = part_ground_truth(vts_a, kept, n_a)
+    rows = part >= 0
+    return part[rows], vts_b[rows]
 
 
-def run_partial(X: PreparedShape, Y: PreparedShape, args, net=None):
-    """:func:`match_partial` of part ``Y`` (prepared at ``X``'s scale) to full ``X``: WKS on X's
-    grid (upper energies, 200-eigenpair bases) or the network's features."""
+def run_partial(X: PreparedShape, Y: PreparedShape, args):
+    """:func:`match_partial` of part ``Y`` (prepared at ``X``'s scale) to full ``X`` with WKS on
+    X's grid (upper energies of ``--k-descr`` eigenpairs) and the ``--candidates`` given."""
     k = max(args.k_final, args.k_descr)
     ensure_bases([X, Y], k)
     bx, by = X.basis(k), Y.basis(k)
-    if net is None:
-        dy, dx = partial_wks(by.truncate(args.k_descr), bx.truncate(args.k_descr))
-    else:
-        from torchfmap.features import network_side
-
-        cfg = net.config
-        with torch.no_grad():
-            x = network_side(X, cfg["input"], cfg["n_wks"], cfg["k_eig"])
-            y = network_side(Y, cfg["input"], cfg["n_wks"], cfg["k_eig"], reference=X)
-            dx, dy = net.features(x)[0].double(), net.features(y)[0].double()
+    dy, dx = partial_wks(by.truncate(args.k_descr), bx.truncate(args.k_descr))
     W, _ = X.operators()
     cand = None if args.candidates == "none" else args.candidates
     return match_partial(by, bx, dy, dx, stiffness_full=W, verts_part=Y.verts, faces_part=Y.faces,
                          verts_full=X.verts, faces_full=X.faces, k_init=args.k_init, k_final=args.k_final,
-                         candidates=cand, wks_candidates=net is not None)
+                         candidates=cand)
 
 
 def main() -> None:
@@ -160,11 +151,14 @@ def main() -> None:
                     if (a, b) not in whole_maps:
                         whole_maps[(a, b)] = tfm.match(sa, X).p2p_s2t
                     p2p = whole_maps[(a, b)][part.kept]
+                elif m in nets:  # the matcher as `torchfmap match PART FULL --partial --model` runs it
+                    p2p = tfm.match(part.shape, X, partial=True, model=nets[m], k_init=args.k_init,
+                                    k_final=args.k_final).p2p_s2t
                 else:
                     Y = PreparedShape(part.shape, scale=X.scale)
                     if Y.n_verts != part.shape.n_verts:  # preparation must not re-index: ground truth is by index
                         raise SystemExit(f"preparing the part changed its vertex count ({part.shape.n_verts} -> {Y.n_verts})")
-                    p2p = run_partial(X, Y, args, nets.get(m)).p2p_part2full.cpu().numpy()
+                    p2p = run_partial(X, Y, args).p2p_part2full.cpu().numpy()
                 sec = time.perf_counter() - t
                 err = 100 * float(np.mean(geodesic_error(sb, p2p, src, tgt, geo=geos[b])))
                 results.setdefault((kind, m), []).append((err, sec))

@@ -229,10 +229,10 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
                             step=int(o["step"]), refine=zoom, wks_candidates=net is not None)
     tick("partial")
     # With a model, the WKS candidates compete (match_partial's wks_candidates): say which one won.
-    cands = getattr(res, "candidates", None) or []
-    won = min(cands, key=lambda c: c["score"]) if len(cands) > 1 else {"first": None}
+    cands = res.candidates
+    model_kept = net is not None and all(c["first"] is None for c in cands if c["kept"])
     out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu(),
-                      "partial-model" if net is not None and won["first"] is None else "partial", tick.timings)
+                      "partial-model" if model_kept else "partial", tick.timings)
     if len(cands) > 1:
         out.scores = {("model" if c["first"] is None else f"wks{c['first']}/k{c['k_init']}"): c["score"] for c in cands}
     out.membership = res.membership.detach().cpu().numpy()

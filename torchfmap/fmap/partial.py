@@ -668,7 +668,8 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
 
     Returns:
         :class:`PartialResult` of the selected candidate; its ``candidates`` lists every candidate's
-        ``k_init``, ``first``, ``score``, ``distortion``, ``orientation`` and ``seconds``.
+        ``k_init``, ``first``, ``score``, ``distortion``, ``orientation``, ``seconds`` and
+        ``kept`` (whether it is the one returned).
     """
     import time
 
@@ -718,7 +719,9 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         report.append({"k_init": k_init, "first": first, "score": score, "distortion": dist,
                        "orientation": orient, "seconds": time.perf_counter() - t})
         if best is None or score < best_score:
-            best, best_score = res, score
+            best, best_score, kept = res, score, len(report) - 1
+    for i, r in enumerate(report):
+        r["kept"] = i == kept
     best.candidates = report
     best.timings["candidates"] = sum(r["seconds"] for r in report)
     return best

@@ -85,8 +85,8 @@ class FMapNet(torch.nn.Module):
         self.net = build_network(network, input_channels(input, n_wks), out_channels, width, n_blocks, dropout, n_layers)
         if lap_mask not in ("difference", "resolvent"):
             raise ValueError(f"unknown lap_mask {lap_mask!r} (expected 'difference' or 'resolvent')")
-        self.loss_fn = FMapLoss(w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, lap_mask=lap_mask)
-        self.w_partial_orth = float(w_partial_orth)
+        self.loss_fn = FMapLoss(w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, lap_mask=lap_mask,
+                                w_partial_orth=w_partial_orth)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "FMapNet":
@@ -175,4 +175,4 @@ class FMapNet(torch.nn.Module):
         ratio = float(y["mass"].sum() / x["mass"].sum())
         rank = estimate_rank(y["evals"][0, :k], x["evals"][0, :k], ratio)
         soft = self.soft_fmaps(fx, fy, x, y, both=False) if self.loss_fn.weights["couple"] else None
-        return self.loss_fn.partial(C_xy, rank, soft, w_orth=self.w_partial_orth)
+        return self.loss_fn.partial(C_xy, rank, soft)

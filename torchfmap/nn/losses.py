@@ -100,14 +100,15 @@ class FMapLoss(torch.nn.Module):
     """Weighted sum of the unsupervised losses; returns ``(total, {name: value})``.
 
     Weights of zero skip a term; ``lap_mask``: the form of the Laplacian term
-    (:func:`laplacian_commutativity_loss`). Expected keyword inputs: ``C_xy``, ``C_yx``, ``evals_x``,
+    (:func:`laplacian_commutativity_loss`); ``w_partial_orth``: the weight of
+    :func:`partial_orthogonality_loss` in :meth:`partial`. Expected keyword inputs: ``C_xy``, ``C_yx``, ``evals_x``,
     ``evals_y`` and, for coupling, ``C_soft_xy`` / ``C_soft_yx``.
     """
 
     def __init__(self, w_bij: float = 1.0, w_orth: float = 1.0, w_lap: float = 0.0, w_couple: float = 1.0,
-                 lap_mask: str = "difference"):
+                 lap_mask: str = "difference", w_partial_orth: float = 1.0):
         super().__init__()
-        self.weights = {"bij": w_bij, "orth": w_orth, "lap": w_lap, "couple": w_couple}
+        self.weights = {"bij": w_bij, "orth": w_orth, "lap": w_lap, "couple": w_couple, "partial_orth": w_partial_orth}
         self.lap_mask = lap_mask
 
     def forward(self, C_xy, C_yx, evals_x=None, evals_y=None, C_soft_xy=None, C_soft_yx=None):
@@ -122,17 +123,20 @@ class FMapLoss(torch.nn.Module):
                             + laplacian_commutativity_loss(C_yx, evals_y, evals_x, mask=self.lap_mask))
         if w["couple"] and C_soft_xy is not None:
             terms["couple"] = coupling_loss(C_xy, C_soft_xy) + (coupling_loss(C_yx, C_soft_yx) if C_soft_yx is not None else 0.0)
-        total = sum((w[k] * v for k, v in terms.items()), C_xy.new_zeros(()))
-        return total, {k: v.detach() for k, v in terms.items()}
+        return self._total(terms, C_xy)
 
-    def partial(self, C_xy, rank, C_soft_xy=None, w_orth: float = 1.0):
+    def partial(self, C_xy, rank, C_soft_xy=None):
         """The loss of a pair whose ``y`` is a part of a full ``x``: only what stays true for a part,
-        ``w_orth ·`` :func:`partial_orthogonality_loss` of ``C_xy`` ``[B, k_p, k_f]`` and the
-        coupling of ``C_xy`` with the part → full soft map (bijectivity, and the map from the part's
+        :func:`partial_orthogonality_loss` of ``C_xy`` ``[B, k_p, k_f]`` and the coupling of
+        ``C_xy`` with the part → full soft map (bijectivity, and the map from the part's
         functions, have no meaning there); returns ``(total, {name: value})``."""
-        terms = {"partial_orth": partial_orthogonality_loss(C_xy, rank)}
-        weights = {"partial_orth": w_orth, "couple": self.weights["couple"]}
-        if weights["couple"] and C_soft_xy is not None:
+        terms = {}
+        if self.weights["partial_orth"]:
+            terms["partial_orth"] = partial_orthogonality_loss(C_xy, rank)
+        if self.weights["couple"] and C_soft_xy is not None:
             terms["couple"] = coupling_loss(C_xy, C_soft_xy)
-        total = sum((weights[k] * v for k, v in terms.items()), C_xy.new_zeros(()))
+        return self._total(terms, C_xy)
+
+    def _total(self, terms: dict[str, torch.Tensor], like: torch.Tensor):
+        total = sum((self.weights[k] * v for k, v in terms.items()), like.new_zeros(()))
         return total, {k: v.detach() for k, v in terms.items()}
