@@ -61,6 +61,9 @@ def classical_basis_size(opts: dict[str, Any]) -> int:
 PARTIAL_K_INIT = 30
 PARTIAL_K_FINAL = 100
 PARTIAL_BASIS = 200
+#: Rounds of geodesic trilateration after the partial ZoomOut
+#: (:func:`torchfmap.fmap.distances.geodesic_refine`; 0 turns it off).
+PARTIAL_GEODESIC_ITERS = 4
 #: The matcher's options that apply to partial matching (it has its own energy and weights).
 PARTIAL_OPTIONS = ("k_init", "k_final", "step", "refine", "zoomout_samples")
 

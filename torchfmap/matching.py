@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_K_FINAL, PARTIAL_K_INIT,
+from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS, PARTIAL_K_FINAL, PARTIAL_K_INIT,
                        check_partial_options, classical_basis_size, resolve_options)
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input, turn_input
@@ -226,7 +226,8 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     with torch_threads(1):
         res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
                             verts_full=X.verts, faces_full=X.faces, k_init=k_init, k_final=k_final,
-                            step=int(o["step"]), refine=zoom, wks_candidates=net is not None)
+                            step=int(o["step"]), refine=zoom, wks_candidates=net is not None,
+                            geodesic_iters=PARTIAL_GEODESIC_ITERS if zoom else 0)
     tick("partial")
     # With a model, the WKS candidates compete (match_partial's wks_candidates): say which one won.
     cands = res.candidates

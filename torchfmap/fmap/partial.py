@@ -26,7 +26,9 @@ The solve alternates (as the paper does) between
 
 Then a partial ZoomOut grows ``k_x`` with ``k_y`` following the part's spectrum, extracting the
 point map only among full vertices inside the estimated region (``v > 0.5``) and re-estimating
-``v`` from the map as it sharpens.
+``v`` from the map as it sharpens. Last, geodesic trilateration
+(:func:`~torchfmap.fmap.distances.geodesic_refine`, anchored away from the cut) moves back the
+regions the spectral steps sent astray, where the rest of the part is right.
 
 What was measured while building it (FAUST_r, a part of one pose to another pose of the person):
 spectral descriptors are what limits it. Low-energy WKS are global and a cut changes them
@@ -54,10 +56,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..defaults import PARTIAL_K_FINAL, PARTIAL_K_INIT
+from ..defaults import PARTIAL_GEODESIC_ITERS, PARTIAL_K_FINAL, PARTIAL_K_INIT
 from ..operators import face_areas
 from ..timing import StageTimer
 from .convert import knn
+from .distances import _np, geodesic_anchors, geodesic_refine, heat_solver, metric_distortion
 from .solve import (
     _effective_descriptors,
     descriptor_commutativity_operators,
@@ -483,45 +486,12 @@ def partial_zoomout(
 
 
 # ------------------------------------------------------------------------------ candidate selection
-def metric_distortion(p2p_yx: np.ndarray | torch.Tensor, verts_part, faces_part, verts_full, faces_full, *,
-                      n_samples: int = 30, solvers: tuple | None = None) -> float:
-    """Mean ``|d_Y(s, y) − d_X(T(s), T(y))|`` over ``n_samples`` farthest-point samples ``s`` of the
-    part and all part vertices ``y`` (heat-method geodesics, units of the meshes): how far the map
-    ``T`` (``p2p_yx``) is from an isometry. No ground truth.
-
-    A region sent to the wrong place (a swapped limb) distorts distances from the samples a lot;
-    a left–right flip of the whole part does not (it is an isometry), which is what
-    :func:`~torchfmap.symmetry.orientation_score` sees. ``solvers``: ``(part, full)`` heat solvers
-    (``potpourri3d.MeshHeatMethodDistanceSolver``) to share between calls.
-    """
-    from ..sampling import farthest_point_sampling
-
-    p2p = np.asarray(p2p_yx.detach().cpu() if isinstance(p2p_yx, torch.Tensor) else p2p_yx, dtype=np.int64)
-    vy = _np(verts_part)
-    sy, sx = solvers if solvers is not None else _heat_solvers(verts_part, faces_part, verts_full, faces_full)
-    s = farthest_point_sampling(vy, min(n_samples, vy.shape[0]))
-    dy = np.stack([sy.compute_distance(int(i)) for i in s])
-    dx = np.stack([sx.compute_distance(int(j)) for j in p2p[s]])
-    return float(np.abs(dy - dx[:, p2p]).mean())
-
-
-def _np(a, dtype=np.float64) -> np.ndarray:
-    return np.asarray(a.detach().cpu() if isinstance(a, torch.Tensor) else a, dtype=dtype)
-
-
 def _prepared_meshes(verts_part, faces_part, verts_full, faces_full) -> tuple:
     from ..prepared import PreparedShape
     from ..shape import Shape
 
     return tuple(PreparedShape(Shape(_np(v), _np(f, np.int64)), cache=False)
                  for v, f in ((verts_part, faces_part), (verts_full, faces_full)))
-
-
-def _heat_solvers(verts_part, faces_part, verts_full, faces_full) -> tuple:
-    import potpourri3d as pp3d
-
-    return (pp3d.MeshHeatMethodDistanceSolver(_np(verts_part), _np(faces_part, np.int64)),
-            pp3d.MeshHeatMethodDistanceSolver(_np(verts_full), _np(faces_full, np.int64)))
 
 
 def candidate_score(p2p_yx, verts_part, faces_part, verts_full, faces_full, *, n_samples: int = 30,
@@ -554,6 +524,8 @@ def _match_partial_one(
     k_init: int = PARTIAL_K_INIT, k_final: int = PARTIAL_K_FINAL, step: int = 5, n_alternations: int = 1,
     w_pull: float = 1.0, w_push: float = 1.0, w_lap: float = 0.1, w_slant: float = 0.1,
     w_orient: float = 1.0, w_dcomm: float = 1.0, w_smooth: float = 0.1, w_area: float = 1.0, refine: bool = True,
+    geodesic_iters: int = PARTIAL_GEODESIC_ITERS, solvers: tuple | None = None,
+    anchors: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PartialResult:
     """One solve + refinement of :func:`match_partial` (no candidates). Match a part Y to a full shape X: for each part vertex, its full vertex.
 
@@ -580,6 +552,11 @@ def _match_partial_one(
         k_final, step: partial ZoomOut's final full-side size and increment; refine: run it.
         n_alternations: C-step / v-step rounds after the first C-step.
         w_*: relative weights (see :func:`solve_partial_fmap` and :func:`update_membership`).
+        geodesic_iters: rounds of :func:`~torchfmap.fmap.distances.geodesic_refine` after ZoomOut
+            (needs both meshes; 0: none), anchored away from the part's boundary (``weights_part``);
+            the map and ``v`` are then re-read from the refined point map.
+        solvers, anchors: the heat solvers ``(part, full)`` and the part's anchors of
+            :func:`~torchfmap.fmap.distances.geodesic_refine`, shared between candidates.
 
     Returns:
         :class:`PartialResult` (``p2p_part2full`` on the bases' device).
@@ -628,6 +605,16 @@ def _match_partial_one(
         C, p2p, v = partial_zoomout(C, Phx, mx, ex, Phy, my, ey, membership=v if n_alternations else None,
                                     k_final=k_final, step=step)
     tick("refine")
+    meshes = (verts_part, faces_part, verts_full, faces_full)
+    if geodesic_iters > 0 and all(m is not None for m in meshes):
+        # ZoomOut keeps what the spectral solve got wrong region by region (a limb sent to its
+        # twin); distances from the right majority of the part move it back.
+        p2p = geodesic_refine(p2p, *meshes, n_iter=geodesic_iters, weights_y=weights_part,
+                              solvers=solvers, anchors=anchors)
+        ky_c, kx_c = C.shape
+        C = Phy[:, :ky_c].T @ (my[:, None] * Phx[p2p, :kx_c])
+        v = membership_from_pointmap(p2p, Phx[:, :kx_c], mx, ex[:kx_c], my)
+        tick("geodesic")
     return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, tick.timings)
 
 
@@ -704,7 +691,13 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         if (k_init, first) not in seen:
             seen.add((k_init, first))
             runs.append((k_init, first))
-    solvers, prepared = _heat_solvers(*meshes), _prepared_meshes(*meshes)
+    solvers = (heat_solver(*meshes[:2]), heat_solver(*meshes[2:]))
+    prepared = _prepared_meshes(*meshes)
+    if kwargs.get("geodesic_iters", PARTIAL_GEODESIC_ITERS) > 0 and "anchors" not in kwargs:
+        w = kwargs.get("weights_part")
+        w = boundary_weights(*meshes[:2], radius=kwargs.get("boundary_radius", 0.1)) if w is None else w
+        kwargs["anchors"] = geodesic_anchors(_np(meshes[0]), solvers[0], weights_y=w)
+    kwargs.setdefault("solvers", solvers)
     best, best_score, report = None, math.inf, []
     for k_init, first in runs:
         t = time.perf_counter()
