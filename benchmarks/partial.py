@@ -1,8 +1,7 @@
 """Partial matching on FAUST_r: a part of one pose matched to another pose of the same person.
 
     python benchmarks/partial.py [--pairs N] [--data DIR] [--kinds cut,holes] [--model pretrained,pretrained_partial]
-                                 [--no-baseline]
-                                 [--candidates auto|none]
+                                 [--no-baseline] [--no-reference] [--verbose]
 
 For ``N`` pairs ``(a, b)`` of 080–099 with ``a // 10 == b // 10`` and ``a ≠ b`` (chosen
 deterministically), shape ``a`` is cut (``cut``: a plane removing 25–40 % of its area; ``holes``:
@@ -10,14 +9,16 @@ deterministically), shape ``a`` is cut (``cut``: a plane removing 25–40 % of i
 the whole of ``b``:
 
 - ``full pipeline``: ``torchfmap.match(part, b)``, the classical full-shape pipeline (baseline);
-- ``partial``: :func:`torchfmap.fmap.partial.match_partial` with the upper-energy WKS of
+- ``partial``: ``torchfmap.match(part, b, partial=True)``, as ``torchfmap match PART FULL --partial``
+  runs it: :func:`torchfmap.fmap.partial.match_partial` with the upper-energy WKS of
   :func:`~torchfmap.fmap.partial.partial_wks` on ``b``'s grid (the part prepared at ``b``'s scale),
-  boundary-weighted descriptor, commutativity and orientation terms, partial ZoomOut 30 → 100, by
-  default 3 candidates (``k_init``, WKS energy range) selected by metric distortion + orientation
-  (``--candidates none``: the single solve);
+  boundary-weighted descriptor, commutativity and orientation terms, partial ZoomOut 30 → 100 and
+  geodesic trilateration; three solves (``k_init``, WKS energy range) and, for a part with holes,
+  the part with its holes filled matched as a whole shape, selected by metric distortion +
+  orientation;
 - with ``--model``: ``partial (<model>)``, ``torchfmap.match(part, b, partial=True, model=...)``:
-  the same solve driven by each network's per-vertex features (the part's WKS input on ``b``'s
-  energy grid), against two WKS solves, as ``torchfmap match --partial --model`` runs it;
+  the same driven by each network's per-vertex features (the part's WKS input on ``b``'s energy
+  grid), against two WKS solves (and the filled part through the network);
 - ``whole a (ref.)``: the uncut ``a`` matched to ``b`` by the full pipeline, read on the part's
   vertices: what the pair allows without partiality (a pair the full pipeline gets wrong whole is
   hard for the partial path too).
@@ -46,8 +47,7 @@ import torchfmap as tfm
 from torchfmap.data.datasets import read_vts
 from torchfmap.data.partial import part_ground_truth, random_part
 from torchfmap.eval import GeodesicDistances, geodesic_error
-from torchfmap.fmap.partial import match_partial, partial_wks
-from torchfmap.prepared import PreparedShape, ensure_bases
+from torchfmap.prepared import PreparedShape
 from torchfmap.shape import load_shape
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,20 +76,6 @@ def ground_truth(kept: np.ndarray, vts_a: np.ndarray, vts_b: np.ndarray, n_a: in
     return part[rows], vts_b[rows]
 
 
-def run_partial(X: PreparedShape, Y: PreparedShape, args):
-    """:func:`match_partial` of part ``Y`` (prepared at ``X``'s scale) to full ``X`` with WKS on
-    X's grid (upper energies of ``--k-descr`` eigenpairs) and the ``--candidates`` given."""
-    k = max(args.k_final, args.k_descr)
-    ensure_bases([X, Y], k)
-    bx, by = X.basis(k), Y.basis(k)
-    dy, dx = partial_wks(by.truncate(args.k_descr), bx.truncate(args.k_descr))
-    W, _ = X.operators()
-    cand = None if args.candidates == "none" else args.candidates
-    return match_partial(by, bx, dy, dx, stiffness_full=W, verts_part=Y.verts, faces_part=Y.faces,
-                         verts_full=X.verts, faces_full=X.faces, k_init=args.k_init, k_final=args.k_final,
-                         candidates=cand)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=6, help="number of (a, b) pairs (default 6)")
@@ -103,10 +89,6 @@ def main() -> None:
                     help="skip the reference row: the uncut shape a matched to b by the full pipeline")
     ap.add_argument("--k-init", type=int, default=30)
     ap.add_argument("--k-final", type=int, default=100)
-    ap.add_argument("--candidates", default="auto", choices=["auto", "none"],
-                    help="match_partial's candidates: 'auto' (several solves, selected by metric distortion and "
-                         "orientation) or 'none' (one solve, as before)")
-    ap.add_argument("--k-descr", type=int, default=200, help="eigenpairs of the WKS (classical partial path)")
     ap.add_argument("--eval-points", type=int, default=300,
                     help="ground-truth rows evaluated per pair, evenly spread (0: all; exact geodesics of a bad "
                          "map cost ~70 ms a row on 5k vertices)")
@@ -151,20 +133,18 @@ def main() -> None:
                     if (a, b) not in whole_maps:
                         whole_maps[(a, b)] = tfm.match(sa, X).p2p_s2t
                     p2p = whole_maps[(a, b)][part.kept]
-                elif m in nets:  # the matcher as `torchfmap match PART FULL --partial --model` runs it
-                    p2p = tfm.match(part.shape, X, partial=True, model=nets[m], k_init=args.k_init,
-                                    k_final=args.k_final).p2p_s2t
-                else:
-                    Y = PreparedShape(part.shape, scale=X.scale)
-                    if Y.n_verts != part.shape.n_verts:  # preparation must not re-index: ground truth is by index
-                        raise SystemExit(f"preparing the part changed its vertex count ({part.shape.n_verts} -> {Y.n_verts})")
-                    p2p = run_partial(X, Y, args).p2p_part2full.cpu().numpy()
+                else:  # the matcher as `torchfmap match PART FULL --partial [--model NAME]` runs it
+                    res = tfm.match(part.shape, X, partial=True, model=nets.get(m), k_init=args.k_init,
+                                    k_final=args.k_final)
+                    p2p = res.p2p_s2t
+                    kept = min(res.scores, key=res.scores.get) if res.scores else "-"
                 sec = time.perf_counter() - t
                 err = 100 * float(np.mean(geodesic_error(sb, p2p, src, tgt, geo=geos[b])))
                 results.setdefault((kind, m), []).append((err, sec))
                 if args.verbose:
                     print(f"  {kind:5s} {a:03d}->{b:03d} removed {100 * part.removed_fraction:4.1f}%  {m:30s} "
-                          f"err {err:6.2f}  {sec:5.1f} s", flush=True)
+                          f"err {err:6.2f}  {sec:5.1f} s" + (f"  kept {kept}" if m.startswith("partial") else ""),
+                          flush=True)
     print(f"\nFAUST_r partial benchmark: {len(pairs)} pairs, mean geodesic error x100 on the target (exact, "
           f"{args.eval_points or 'all'} ground-truth points a pair)")
     print(f"| {'parts':5s} | {'method':30s} | {'mean':>6s} | {'median':>6s} | {'max':>6s} | {'s/pair':>6s} |")

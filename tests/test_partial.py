@@ -296,3 +296,68 @@ def test_match_partial_option_keeps_the_part_at_the_full_scale():
     assert res.membership.shape == (s.n_verts,)
     err = np.linalg.norm(s.verts[res.p2p_s2t] - s.verts[cut.kept], axis=1) / np.sqrt(s.area())
     assert np.median(err) < 0.03, np.median(err)
+
+
+def test_fill_holes_closes_a_holed_mesh(make_icosphere):
+    from torchfmap.data.partial import boundary_loops, fill_holes
+    from torchfmap.shape import _edge_counts
+
+    s = make_icosphere(3)
+    part = holes(s, 3, 0.15, seed=0)
+    loops = boundary_loops(part.shape.faces)
+    assert 1 <= len(loops) <= 3
+    assert sum(lp.size for lp in loops) == int((_edge_counts(part.shape.faces)[1] == 1).sum())
+    filled = fill_holes(part.shape)
+    n = part.shape.n_verts
+    assert filled.n_verts == n + len(loops)
+    np.testing.assert_array_equal(filled.verts[:n], part.shape.verts)
+    counts = _edge_counts(filled.faces)[1]
+    assert np.all(counts == 2)  # closed
+    assert filled.n_verts - counts.size + filled.faces.shape[0] == 2  # a sphere again
+    # Consistent orientation: every directed edge appears once.
+    f = filled.faces
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    assert np.unique(directed, axis=0).shape[0] == directed.shape[0]
+    assert fill_holes(s) is s and boundary_loops(s.faces) == []
+
+
+def test_fill_holes_refuses_a_point_cloud():
+    from torchfmap.data.partial import fill_holes
+
+    with pytest.raises(ValueError, match="point cloud"):
+        fill_holes(Shape(np.random.default_rng(0).normal(size=(50, 3)), None))
+
+
+def test_extra_maps_compete_and_are_named(body_match):
+    X, Y, cut, _, (dx, dy) = body_match
+    bx, by = X.basis(80), Y.basis(80)
+    rng = np.random.default_rng(0)
+    junk = rng.integers(0, X.n_verts, Y.n_verts)
+    res = P.match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
+                          verts_full=X.verts, faces_full=X.faces, k_init=20, k_final=60, candidates=None,
+                          extra_maps={"truth": cut.kept, "junk": junk})
+    names = [c["name"] for c in res.candidates]
+    assert names == ["features", "truth", "junk"]
+    scores = {c["name"]: c["score"] for c in res.candidates}
+    assert scores["junk"] > scores["truth"]
+    kept = [c["name"] for c in res.candidates if c["kept"]]
+    assert kept in (["truth"], ["features"])
+    err = np.linalg.norm(X.verts[res.p2p_part2full.numpy()] - X.verts[cut.kept], axis=1)
+    assert np.median(err) < 0.03
+    with pytest.raises(ValueError, match="a full vertex per part vertex"):
+        P.match_partial(by, bx, dy, dx, verts_part=Y.verts, faces_part=Y.faces, verts_full=X.verts,
+                        faces_full=X.faces, k_init=20, k_final=60, candidates=None, extra_maps={"short": cut.kept[:-1]})
+
+
+def test_holed_part_gets_the_filled_candidate():
+    import torchfmap as tfm
+    from torchfmap.data.synthetic import articulated_body
+
+    s = articulated_body(resolution=2)
+    part = holes(s, 4, 0.15, seed=3)
+    res = tfm.match(part.shape, s, partial=True, k_init=20, k_final=60)
+    assert "filled" in res.scores and "wks" in res.scores
+    assert res.method in ("partial", "partial-filled")
+    assert (res.method == "partial-filled") == (min(res.scores, key=res.scores.get) == "filled")
+    err = np.linalg.norm(s.verts[res.p2p_s2t] - s.verts[part.kept], axis=1) / np.sqrt(s.area())
+    assert np.median(err) < 0.03, np.median(err)

@@ -512,7 +512,7 @@ def cmd_match(args: argparse.Namespace) -> int:
     if res.scores:
         what = "metric distortion + orientation" if res.membership is not None else "||C^T C - I||"
         print(f"  candidates ({what}, smaller is kept): "
-              + ", ".join(f"{k} {v:.3f}" for k, v in res.scores.items()) + f" -> kept {res.method}")
+              + ", ".join(f"{k} {v:.3f}" for k, v in res.scores.items()) + f" -> kept {min(res.scores, key=res.scores.get)}")
     t0 = time.perf_counter()
     _write_map(args.output, res.p2p_s2t)
     if args.save_fmap:

@@ -63,13 +63,15 @@ class MatchResult:
             target (in the target's unit-area eigenbasis) to those of its pull-back on the source,
             ``a_source = C a_target``; it is ``Φ_s⁺ Π Φ_t`` of the point map after refinement.
         method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept;
-            ``"adapted"`` when test-time fine-tuning gave the kept map); ``"partial"`` or
-            ``"partial-model"`` with ``partial=True`` (with a model, ``"partial"`` when one of the
-            WKS candidates beat the network's features).
+            ``"adapted"`` when test-time fine-tuning gave the kept map); with ``partial=True``,
+            ``"partial"`` (a WKS solve was kept), ``"partial-model"`` (the network's features'
+            solve) or ``"partial-filled"`` / ``"partial-model-filled"`` (the part with its holes
+            filled, matched as a whole shape).
         timings: seconds per stage.
-        scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (with a model and
+        scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (with
             ``partial=True``: each candidate's metric distortion + orientation score,
-            :func:`~torchfmap.fmap.partial.candidate_score`).
+            :func:`~torchfmap.fmap.partial.candidate_score`, keyed ``"wks"``/``"model"``,
+            ``"wks<energy>/k<k_init>"``, ``"filled"``); the lowest is kept.
         membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
             the source covers (``fmap_t2s`` is then ``[k_source, k_target]``, rectangular).
     """
@@ -198,6 +200,7 @@ def _at_scale(source: Any, full: PreparedShape, cache: bool) -> PreparedShape:
 def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o: dict[str, Any], tick: StageTimer,
              k_init: int) -> MatchResult:
     """Part Y → full X by :func:`~torchfmap.fmap.partial.match_partial` (results on the prepared shapes)."""
+    from .data.partial import boundary_loops, fill_holes
     from .fmap.partial import match_partial, partial_wks
 
     zoom = o["refine"] == "zoomout"
@@ -223,19 +226,28 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
                       for s, ref in ((Y, X), (X, None)))
         dy, dx = fy, fx
     tick("features")
+    extra = {}
+    if zoom and len(boundary_loops(Y.faces)) > 1:
+        # A part with holes is nearly a whole shape once they are filled: the whole-shape matcher
+        # (with the model, if any) competes with the partial solves.
+        filled = match(fill_holes(Shape(Y.verts, Y.faces)), X, model=net, cache=False)
+        extra["filled"] = X.to_core[filled.p2p_s2t[:Y.n_verts]]
+        tick("filled")
     with torch_threads(1):
         res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
                             verts_full=X.verts, faces_full=X.faces, k_init=k_init, k_final=k_final,
                             step=int(o["step"]), refine=zoom, wks_candidates=net is not None,
-                            geodesic_iters=PARTIAL_GEODESIC_ITERS if zoom else 0)
+                            geodesic_iters=PARTIAL_GEODESIC_ITERS if zoom else 0, extra_maps=extra)
     tick("partial")
-    # With a model, the WKS candidates compete (match_partial's wks_candidates): say which one won.
+    # Several candidates compete (WKS solves, a model's, the filled part's): say which one won.
     cands = res.candidates
-    model_kept = net is not None and all(c["first"] is None for c in cands if c["kept"])
+    kept = next((c["name"] for c in cands if c["kept"]), "features")
+    label = {"features": "model" if net is not None else "wks"}
+    method = "partial-model" if net is not None and kept == "features" else "partial"
     out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu(),
-                      "partial-model" if model_kept else "partial", tick.timings)
+                      f"{method}-filled" if kept == "filled" else method, tick.timings)
     if len(cands) > 1:
-        out.scores = {("model" if c["first"] is None else f"wks{c['first']}/k{c['k_init']}"): c["score"] for c in cands}
+        out.scores = {label.get(c["name"], c["name"]): c["score"] for c in cands}
     out.membership = res.membership.detach().cpu().numpy()
     return out
 

@@ -19,7 +19,8 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from ..shape import Shape, _edge_counts
 
-__all__ = ["PARTS", "PartialShape", "check_part_kind", "holes", "part_ground_truth", "plane_cut", "random_part", "submesh"]
+__all__ = ["PARTS", "PartialShape", "boundary_loops", "check_part_kind", "fill_holes", "holes", "part_ground_truth", "plane_cut",
+           "random_part", "submesh"]
 
 #: Kinds of part :func:`random_part` draws.
 PARTS = ("cut", "holes")
@@ -252,3 +253,51 @@ def part_ground_truth(corr: np.ndarray, kept: np.ndarray, n_verts: int) -> np.nd
     inv = np.full(n_verts, -1, dtype=np.int64)
     inv[kept] = np.arange(kept.size)
     return inv[np.asarray(corr, dtype=np.int64)]
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The boundary loops of a vertex-manifold triangle mesh ``faces`` ``[m, 3]``: each an
+    ``[l]`` int64 array of vertices in the order of its faces' winding (empty list when closed)."""
+    f = np.asarray(faces, dtype=np.int64)
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    n = int(f.max()) + 1
+    key = half[:, 0] * n + half[:, 1]
+    border = half[~np.isin(half[:, 1] * n + half[:, 0], key)]  # half-edges without a twin
+    if not border.size:
+        return []
+    nxt = np.full(n, -1, dtype=np.int64)
+    if np.unique(border[:, 0]).size != border.shape[0]:
+        raise ValueError("the boundary pinches at a vertex (two boundary edges leave it): not vertex-manifold")
+    nxt[border[:, 0]] = border[:, 1]
+    loops, seen = [], np.zeros(n, dtype=bool)
+    for start in border[:, 0]:
+        if seen[start]:
+            continue
+        loop, v = [], int(start)
+        while not seen[v]:
+            seen[v] = True
+            loop.append(v)
+            v = int(nxt[v])
+        loops.append(np.asarray(loop, dtype=np.int64))
+    return loops
+
+
+def fill_holes(shape: Shape) -> Shape:
+    """The mesh with every boundary loop closed by a fan around one new vertex at the loop's
+    centroid: a closed mesh whose first ``shape.n_verts`` vertices are the original's, in order.
+
+    A part with small holes is then nearly its full shape again (same topology, a flat patch for
+    each hole), so a matcher of whole shapes can match it; read the map on the first
+    ``shape.n_verts`` vertices. New faces keep the neighbouring faces' orientation.
+    """
+    if shape.faces is None:
+        raise ValueError("fill_holes needs a triangle mesh, not a point cloud")
+    loops = boundary_loops(shape.faces)
+    if not loops:
+        return shape
+    n = shape.n_verts
+    centres = np.stack([shape.verts[lp].mean(0) for lp in loops])
+    # A boundary half-edge (a, b) belongs to a face winding a -> b: the cap's face is (b, a, c).
+    caps = [np.stack([np.roll(lp, -1), lp, np.full(lp.size, n + i)], 1) for i, lp in enumerate(loops)]
+    return Shape(np.concatenate([shape.verts, centres]), np.concatenate([shape.faces, *caps]),
+                 name=f"{shape.name}-filled" if shape.name else "filled")

@@ -525,7 +525,7 @@ def _match_partial_one(
     w_pull: float = 1.0, w_push: float = 1.0, w_lap: float = 0.1, w_slant: float = 0.1,
     w_orient: float = 1.0, w_dcomm: float = 1.0, w_smooth: float = 0.1, w_area: float = 1.0, refine: bool = True,
     geodesic_iters: int = PARTIAL_GEODESIC_ITERS, solvers: tuple | None = None,
-    anchors: tuple[np.ndarray, np.ndarray] | None = None,
+    anchors: tuple[np.ndarray, np.ndarray] | None = None, p2p_init: np.ndarray | torch.Tensor | None = None,
 ) -> PartialResult:
     """One solve + refinement of :func:`match_partial` (no candidates). Match a part Y to a full shape X: for each part vertex, its full vertex.
 
@@ -557,6 +557,8 @@ def _match_partial_one(
             the map and ``v`` are then re-read from the refined point map.
         solvers, anchors: the heat solvers ``(part, full)`` and the part's anchors of
             :func:`~torchfmap.fmap.distances.geodesic_refine`, shared between candidates.
+        p2p_init: ``[n_y]`` a point map found elsewhere: no solve and no ZoomOut, only the
+            geodesic refinement (the features are then unused).
 
     Returns:
         :class:`PartialResult` (``p2p_part2full`` on the bases' device).
@@ -575,6 +577,38 @@ def _match_partial_one(
         weights_part = boundary_weights(verts_part, faces_part, radius=boundary_radius)
     if weights_part is not None:
         weights_part = weights_part.to(device=dev, dtype=dt)
+    meshes = (verts_part, faces_part, verts_full, faces_full)
+    if p2p_init is not None:
+        p2p = torch.as_tensor(p2p_init, dtype=torch.int64, device=dev)
+        if p2p.shape != (Phy.shape[0],):
+            raise ValueError(f"p2p_init has shape {tuple(p2p.shape)}, expected ({Phy.shape[0]},): a full vertex per part vertex")
+        kx = min(k_final, Phx.shape[1])
+        C = Phy[:, :min(Phy.shape[1], estimate_rank(ey, ex[:kx], method="spectrum"))].T @ (my[:, None] * Phx[p2p, :kx])
+        v = membership_from_pointmap(p2p, Phx[:, :kx], mx, ex[:kx], my)
+    else:
+        C, p2p, v = _solve_and_zoom(Phx, mx, ex, Phy, my, ey, desc_full, desc_part, meshes, kx, ky, tick,
+                                    stiffness_full=stiffness_full, weights_part=weights_part, orient_ops=orient_ops,
+                                    dcomm_ops=dcomm_ops, k_final=k_final, step=step, n_alternations=n_alternations,
+                                    w_pull=w_pull, w_push=w_push, w_lap=w_lap, w_slant=w_slant, w_orient=w_orient,
+                                    w_dcomm=w_dcomm, w_smooth=w_smooth, w_area=w_area, refine=refine)
+    if geodesic_iters > 0 and all(m is not None for m in meshes):
+        # ZoomOut keeps what the spectral solve got wrong region by region (a limb sent to its
+        # twin); distances from the right majority of the part move it back.
+        p2p = geodesic_refine(p2p, *meshes, n_iter=geodesic_iters, weights_y=weights_part,
+                              solvers=solvers, anchors=anchors)
+        ky_c, kx_c = C.shape
+        C = Phy[:, :ky_c].T @ (my[:, None] * Phx[p2p, :kx_c])
+        v = membership_from_pointmap(p2p, Phx[:, :kx_c], mx, ex[:kx_c], my)
+        tick("geodesic")
+    return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, tick.timings)
+
+
+def _solve_and_zoom(Phx, mx, ex, Phy, my, ey, desc_full, desc_part, meshes, kx, ky, tick, *, stiffness_full,
+                    weights_part, orient_ops, dcomm_ops, k_final, step, n_alternations, w_pull, w_push, w_lap,
+                    w_slant, w_orient, w_dcomm, w_smooth, w_area, refine) -> tuple:
+    """The spectral part of :func:`_match_partial_one`: ``(C_xy, p2p_yx, v)`` after the solve, the
+    C-step / v-step alternations and the partial ZoomOut."""
+    verts_part, faces_part, verts_full, faces_full = meshes
     if orient_ops is None and w_orient > 0 and faces_part is not None and faces_full is not None:
         orient_ops = (orientation_operators(verts_full, faces_full, desc_full, Phx[:, :kx]),
                       orientation_operators(verts_part, faces_part, desc_part, Phy[:, :ky], weights=weights_part))
@@ -605,17 +639,7 @@ def _match_partial_one(
         C, p2p, v = partial_zoomout(C, Phx, mx, ex, Phy, my, ey, membership=v if n_alternations else None,
                                     k_final=k_final, step=step)
     tick("refine")
-    meshes = (verts_part, faces_part, verts_full, faces_full)
-    if geodesic_iters > 0 and all(m is not None for m in meshes):
-        # ZoomOut keeps what the spectral solve got wrong region by region (a limb sent to its
-        # twin); distances from the right majority of the part move it back.
-        p2p = geodesic_refine(p2p, *meshes, n_iter=geodesic_iters, weights_y=weights_part,
-                              solvers=solvers, anchors=anchors)
-        ky_c, kx_c = C.shape
-        C = Phy[:, :ky_c].T @ (my[:, None] * Phx[p2p, :kx_c])
-        v = membership_from_pointmap(p2p, Phx[:, :kx_c], mx, ex[:kx_c], my)
-        tick("geodesic")
-    return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, tick.timings)
+    return C, p2p, v
 
 
 # Candidates of :func:`match_partial`: ``(k_init, first WKS energy)``; ``None``: the ``k_init``, the
@@ -625,7 +649,8 @@ AUTO_CANDIDATES: tuple[tuple[int | None, int | None], ...] = ((None, None), (30,
 
 def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: torch.Tensor, *,
                   candidates: str | tuple | list | None = "auto", n_score_samples: int = 30,
-                  w_orientation_score: float = 0.1, wks_candidates: bool = False, **kwargs) -> PartialResult:
+                  w_orientation_score: float = 0.1, wks_candidates: bool = False,
+                  extra_maps: dict[str, np.ndarray | torch.Tensor] | None = None, **kwargs) -> PartialResult:
     """Match a part Y to a full shape X: for each part vertex, its full vertex.
 
     Runs the solve + partial ZoomOut of :func:`_match_partial_one` (all its keyword arguments
@@ -652,17 +677,24 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
             selection can fall back on the classical descriptors where the features mislead.
         n_score_samples: farthest-point samples of the part for the distortion.
         w_orientation_score: weight of the orientation term in the score.
+        extra_maps: ``{name: p2p_yx [n_y]}``, point maps found elsewhere (for example the part with
+            its holes filled, matched as a whole shape), geodesically refined and scored with the
+            solves (``p2p_init`` of :func:`_match_partial_one`).
 
     Returns:
         :class:`PartialResult` of the selected candidate; its ``candidates`` lists every candidate's
-        ``k_init``, ``first``, ``score``, ``distortion``, ``orientation``, ``seconds`` and
-        ``kept`` (whether it is the one returned).
+        ``name`` (``"features"``, ``"wks<first>/k<k_init>"`` or the ``extra_maps`` key), ``k_init``,
+        ``first``, ``score``, ``distortion``, ``orientation``, ``seconds`` and ``kept`` (whether
+        it is the one returned).
     """
     import time
 
     meshes = [kwargs.get(k) for k in ("verts_part", "faces_part", "verts_full", "faces_full")]
-    if candidates is None or any(m is None for m in meshes):
+    extra = dict(extra_maps or {})
+    if (candidates is None and not extra) or any(m is None for m in meshes):
         return _match_partial_one(basis_part, basis_full, desc_part, desc_full, **kwargs)
+    if candidates is None:
+        candidates = [(None, None)]
     auto = isinstance(candidates, str) and candidates == "auto"
     specs = list(AUTO_CANDIDATES if auto else candidates)
     k_given = int(kwargs.pop("k_init", 30))
@@ -677,8 +709,8 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         except Exception:  # bases too small for the WKS grid: keep the descriptors given
             wks_ok = False
     if auto and not wks_ok and not wks_candidates:  # other features (a network's): the single solve they were tuned for
-        return _match_partial_one(basis_part, basis_full, desc_part, desc_full, k_init=k_given, **kwargs)
-    if auto and not wks_ok:
+        specs = [(None, None)]
+    elif auto and not wks_ok:
         # partial_wks's default energies (which the given features replace) and the upper ones;
         # the low-energy candidate at k_init 40 is left out: on FAUST_r cuts it scored best
         # while wrong against a network's better map (081 -> 082: 0.066 for an error of 24.6
@@ -698,18 +730,18 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         w = boundary_weights(*meshes[:2], radius=kwargs.get("boundary_radius", 0.1)) if w is None else w
         kwargs["anchors"] = geodesic_anchors(_np(meshes[0]), solvers[0], weights_y=w)
     kwargs.setdefault("solvers", solvers)
+    if len(runs) == 1 and not extra:
+        return _match_partial_one(basis_part, basis_full, desc_part, desc_full, k_init=runs[0][0], **kwargs)
     best, best_score, report = None, math.inf, []
-    for k_init, first in runs:
+    jobs = [("features" if f is None else f"wks{f}/k{k}", k, f, None) for k, f in runs]
+    jobs += [(name, k_given, None, m) for name, m in extra.items()]
+    for name, k_init, first, p2p_init in jobs:
         t = time.perf_counter()
         dy, dx = (desc_part, desc_full) if first is None else partial_wks(basis_part, basis_full, first=first)
-        res = _match_partial_one(basis_part, basis_full, dy, dx, k_init=k_init, **kwargs)
-        if len(runs) > 1:
-            score, dist, orient = candidate_score(res.p2p_part2full, *meshes, n_samples=n_score_samples,
-                                                  w_orientation=w_orientation_score, solvers=solvers,
-                                                  prepared=prepared)
-        else:
-            score = dist = orient = float("nan")
-        report.append({"k_init": k_init, "first": first, "score": score, "distortion": dist,
+        res = _match_partial_one(basis_part, basis_full, dy, dx, k_init=k_init, p2p_init=p2p_init, **kwargs)
+        score, dist, orient = candidate_score(res.p2p_part2full, *meshes, n_samples=n_score_samples,
+                                              w_orientation=w_orientation_score, solvers=solvers, prepared=prepared)
+        report.append({"name": name, "k_init": k_init, "first": first, "score": score, "distortion": dist,
                        "orientation": orient, "seconds": time.perf_counter() - t})
         if best is None or score < best_score:
             best, best_score, kept = res, score, len(report) - 1

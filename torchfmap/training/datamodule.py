@@ -350,7 +350,8 @@ class PairDataModule(L.LightningDataModule):
             variant), so that the model does not learn one mesher's triangulation. Validation
             stays on the shapes as given.
         partial: kinds of :data:`~torchfmap.data.partial.PARTS` (learned partial matching): every
-            training shape also gives one random part of each kind (as shape ``<name>~<kind>``,
+            training shape also gives one random part of each kind listed, a kind listed twice two
+            different parts (as shapes ``<name>~<kind>``, ``<name>~<kind>2``, …,
             prepared at its full shape's scale, so that it keeps its area fraction), and each part
             is paired, as ``y``, with every other full training shape as ``x``; such pairs carry
             ``y["partial"] = True`` and train the partial loss. Validation then uses parts of the
@@ -477,8 +478,10 @@ class PairDataModule(L.LightningDataModule):
                 file, kept = part_file(ds.files[name], kind, self._part_seed(name, j))
                 corr = None if item["corr"] is None else part_ground_truth(item["corr"], kept, item["shape"].n_verts)
                 part = PreparedShape(load_shape(file), scale=prepared[name].scale)
-                self.store[f"{name}~{kind}"] = self._load(part, corr, full=prepared[name])
-                self.parts[f"{name}~{kind}"] = name
+                repeat = self.partial[:j].count(kind)  # a kind listed again: another random part of it
+                key = f"{name}~{kind}" + (str(repeat + 1) if repeat else "")
+                self.store[key] = self._load(part, corr, full=prepared[name])
+                self.parts[key] = name
         variants = []
         for name in self.train_names:
             for kind in self.discretizations:
