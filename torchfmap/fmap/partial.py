@@ -28,7 +28,8 @@ Then a partial ZoomOut grows ``k_x`` with ``k_y`` following the part's spectrum,
 point map only among full vertices inside the estimated region (``v > 0.5``) and re-estimating
 ``v`` from the map as it sharpens. Last, geodesic trilateration
 (:func:`~torchfmap.fmap.distances.geodesic_refine`, anchored away from the cut) moves back the
-regions the spectral steps sent astray, where the rest of the part is right.
+regions the spectral steps sent astray, where the rest of the part is right, and the partial
+ZoomOut runs once more from the corrected map to smooth what trilateration leaves coarse.
 
 What was measured while building it (FAUST_r, a part of one pose to another pose of the person):
 spectral descriptors are what limits it. Low-energy WKS are global and a cut changes them
@@ -43,7 +44,9 @@ the wrong place) varies from cut to cut, so :func:`match_partial` by default sol
 candidates (:data:`AUTO_CANDIDATES`) and keeps the one with the lowest ground-truth-free
 :func:`candidate_score`: the metric distortion of the map (heat-method geodesics on both meshes)
 plus a small orientation term (:func:`~torchfmap.symmetry.orientation_score`, which rejects
-left–right flips, isometries the distortion cannot see).
+left–right flips, isometries the distortion cannot see). Maps found another way compete too
+(``extra_maps``: the matcher adds, for a part with holes, the part with its holes filled matched
+as a whole shape, :func:`~torchfmap.data.partial.fill_holes`).
 
 Everything is float64-safe and device-agnostic (tensors follow the bases' dtype and device); the
 features are any per-vertex functions (spectral descriptors or a network's features).
@@ -526,6 +529,7 @@ def _match_partial_one(
     w_orient: float = 1.0, w_dcomm: float = 1.0, w_smooth: float = 0.1, w_area: float = 1.0, refine: bool = True,
     geodesic_iters: int = PARTIAL_GEODESIC_ITERS, solvers: tuple | None = None,
     anchors: tuple[np.ndarray, np.ndarray] | None = None, p2p_init: np.ndarray | torch.Tensor | None = None,
+    rezoom: bool = True,
 ) -> PartialResult:
     """One solve + refinement of :func:`match_partial` (no candidates). Match a part Y to a full shape X: for each part vertex, its full vertex.
 
@@ -559,6 +563,8 @@ def _match_partial_one(
             :func:`~torchfmap.fmap.distances.geodesic_refine`, shared between candidates.
         p2p_init: ``[n_y]`` a point map found elsewhere: no solve and no ZoomOut, only the
             geodesic refinement (the features are then unused).
+        rezoom: after the geodesic refinement, run the partial ZoomOut once more from ``k_init``
+            (:func:`match_partial` scores its candidates before it and runs it on the kept one).
 
     Returns:
         :class:`PartialResult` (``p2p_part2full`` on the bases' device).
@@ -578,13 +584,17 @@ def _match_partial_one(
     if weights_part is not None:
         weights_part = weights_part.to(device=dev, dtype=dt)
     meshes = (verts_part, faces_part, verts_full, faces_full)
+
+    def from_pointmap(p2p: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(C_xy, v)`` read from a point map at full size ``k`` (part size from the spectrum)."""
+        C = Phy[:, :min(Phy.shape[1], estimate_rank(ey, ex[:k], method="spectrum"))].T @ (my[:, None] * Phx[p2p, :k])
+        return C, membership_from_pointmap(p2p, Phx[:, :k], mx, ex[:k], my)
+
     if p2p_init is not None:
         p2p = torch.as_tensor(p2p_init, dtype=torch.int64, device=dev)
         if p2p.shape != (Phy.shape[0],):
             raise ValueError(f"p2p_init has shape {tuple(p2p.shape)}, expected ({Phy.shape[0]},): a full vertex per part vertex")
-        kx = min(k_final, Phx.shape[1])
-        C = Phy[:, :min(Phy.shape[1], estimate_rank(ey, ex[:kx], method="spectrum"))].T @ (my[:, None] * Phx[p2p, :kx])
-        v = membership_from_pointmap(p2p, Phx[:, :kx], mx, ex[:kx], my)
+        C, v = from_pointmap(p2p, min(k_final, Phx.shape[1]))
     else:
         C, p2p, v = _solve_and_zoom(Phx, mx, ex, Phy, my, ey, desc_full, desc_part, meshes, kx, ky, tick,
                                     stiffness_full=stiffness_full, weights_part=weights_part, orient_ops=orient_ops,
@@ -596,11 +606,26 @@ def _match_partial_one(
         # twin); distances from the right majority of the part move it back.
         p2p = geodesic_refine(p2p, *meshes, n_iter=geodesic_iters, weights_y=weights_part,
                               solvers=solvers, anchors=anchors)
-        ky_c, kx_c = C.shape
-        C = Phy[:, :ky_c].T @ (my[:, None] * Phx[p2p, :kx_c])
-        v = membership_from_pointmap(p2p, Phx[:, :kx_c], mx, ex[:kx_c], my)
         tick("geodesic")
+        if rezoom and refine and k_final > kx:
+            C, p2p, v = _rezoom(p2p, basis_part, basis_full, kx, k_final, step)
+            tick("rezoom")
+        else:
+            C, v = from_pointmap(p2p, C.shape[1])
     return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, tick.timings)
+
+
+def _rezoom(p2p: torch.Tensor, basis_part, basis_full, k_init: int, k_final: int, step: int) -> tuple:
+    """``(C_xy, p2p_yx, v)``: the partial ZoomOut from ``k_init`` once more, started from the map
+    that geodesic trilateration corrected. Trilateration is coarse (each vertex on its own, from
+    heat-method distances) and ZoomOut smooths it: on FAUST_r cuts 3.6 -> 2.6."""
+    ex, Phx, mx = basis_full.evals, basis_full.evecs, basis_full.mass
+    ey, Phy, my = (t.to(Phx) for t in (basis_part.evals, basis_part.evecs, basis_part.mass))
+    p2p = torch.as_tensor(p2p, dtype=torch.int64, device=Phx.device)
+    ky = min(Phy.shape[1], estimate_rank(ey, ex[:k_init], method="spectrum"))
+    C = Phy[:, :ky].T @ (my[:, None] * Phx[p2p, :k_init])
+    v = membership_from_pointmap(p2p, Phx[:, :k_init], mx, ex[:k_init], my)
+    return partial_zoomout(C, Phx, mx, ex, Phy, my, ey, membership=v, k_final=k_final, step=step)
 
 
 def _solve_and_zoom(Phx, mx, ex, Phy, my, ey, desc_full, desc_part, meshes, kx, ky, tick, *, stiffness_full,
@@ -738,7 +763,8 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
     for name, k_init, first, p2p_init in jobs:
         t = time.perf_counter()
         dy, dx = (desc_part, desc_full) if first is None else partial_wks(basis_part, basis_full, first=first)
-        res = _match_partial_one(basis_part, basis_full, dy, dx, k_init=k_init, p2p_init=p2p_init, **kwargs)
+        res = _match_partial_one(basis_part, basis_full, dy, dx, k_init=k_init, p2p_init=p2p_init, rezoom=False,
+                                 **kwargs)
         score, dist, orient = candidate_score(res.p2p_part2full, *meshes, n_samples=n_score_samples,
                                               w_orientation=w_orientation_score, solvers=solvers, prepared=prepared)
         report.append({"name": name, "k_init": k_init, "first": first, "score": score, "distortion": dist,
@@ -749,4 +775,13 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         r["kept"] = i == kept
     best.candidates = report
     best.timings["candidates"] = sum(r["seconds"] for r in report)
+    k0, k_final = report[kept]["k_init"], kwargs.get("k_final", PARTIAL_K_FINAL)
+    if (kwargs.get("geodesic_iters", PARTIAL_GEODESIC_ITERS) > 0 and kwargs.get("refine", True)
+            and k_final > k0):
+        # Candidates are scored before this last ZoomOut: scored after it, a worse one won on
+        # a FAUST_r cut (080 -> 081: 6.8 kept against 3.6).
+        t = time.perf_counter()
+        C, p2p, v = _rezoom(best.p2p_part2full, basis_part, basis_full, k0, k_final, kwargs.get("step", 5))
+        best.p2p_part2full, best.fmap, best.membership = p2p.to(torch.int64), C, v
+        best.timings["rezoom"] = time.perf_counter() - t
     return best
