@@ -18,7 +18,7 @@ the whole of ``b``:
   orientation;
 - with ``--model``: ``partial (<model>)``, ``torchfmap.match(part, b, partial=True, model=...)``:
   the same driven by each network's per-vertex features (the part's WKS input on ``b``'s energy
-  grid), against two WKS solves (and the filled part through the network);
+  grid), against the classical candidates (and the filled part through the network);
 - ``whole a (ref.)``: the uncut ``a`` matched to ``b`` by the full pipeline, read on the part's
   vertices: what the pair allows without partiality (a pair the full pipeline gets wrong whole is
   hard for the partial path too).

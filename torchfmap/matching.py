@@ -135,10 +135,14 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     partial: the source is a part of the target (a cut, a scan with holes): the partial functional
         map of Rodolà et al. 2017 (:func:`~torchfmap.fmap.partial.match_partial`: a slanted
         rectangular map of rank set by the area ratio, a membership function on the target solved
-        with it, ZoomOut restricted to the estimated region). The source is prepared at the
-        target's scale, so the files must share units. Features: WKS on the target's energy grid,
-        or the model's. Options: k_init (the target side of the solved map, default 30), k_final,
-        step, refine (``"zoomout"``/``"none"``); the classical weights and landmarks do not apply.
+        with it, ZoomOut restricted to the estimated region, then geodesic trilateration and
+        ZoomOut again). Several solves compete (WKS energy ranges, the model's features), and a
+        source with holes also as a whole shape with its holes filled; the least distorted map is
+        kept (``MatchResult.scores``). The source is prepared at the target's scale, so the files
+        must share units. Features: WKS on the target's energy grid, or the model's. Options:
+        k_init (the target side of the solved map, default 30), k_final, step, refine
+        (``"zoomout"``/``"none"``: ``"none"`` also skips trilateration and the filled candidate);
+        the classical weights and landmarks do not apply.
         ``MatchResult.membership`` holds the estimated region.
 
     Shapes as scanners and remeshers give them are repaired when prepared (duplicate vertices

@@ -584,17 +584,12 @@ def _match_partial_one(
     if weights_part is not None:
         weights_part = weights_part.to(device=dev, dtype=dt)
     meshes = (verts_part, faces_part, verts_full, faces_full)
-
-    def from_pointmap(p2p: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(C_xy, v)`` read from a point map at full size ``k`` (part size from the spectrum)."""
-        C = Phy[:, :min(Phy.shape[1], estimate_rank(ey, ex[:k], method="spectrum"))].T @ (my[:, None] * Phx[p2p, :k])
-        return C, membership_from_pointmap(p2p, Phx[:, :k], mx, ex[:k], my)
-
+    bases = (Phx, mx, ex, Phy, my, ey)
     if p2p_init is not None:
         p2p = torch.as_tensor(p2p_init, dtype=torch.int64, device=dev)
         if p2p.shape != (Phy.shape[0],):
             raise ValueError(f"p2p_init has shape {tuple(p2p.shape)}, expected ({Phy.shape[0]},): a full vertex per part vertex")
-        C, v = from_pointmap(p2p, min(k_final, Phx.shape[1]))
+        C, v = _from_pointmap(p2p, bases, min(k_final, Phx.shape[1]))
     else:
         C, p2p, v = _solve_and_zoom(Phx, mx, ex, Phy, my, ey, desc_full, desc_part, meshes, kx, ky, tick,
                                     stiffness_full=stiffness_full, weights_part=weights_part, orient_ops=orient_ops,
@@ -608,23 +603,27 @@ def _match_partial_one(
                               solvers=solvers, anchors=anchors)
         tick("geodesic")
         if rezoom and refine and k_final > kx:
-            C, p2p, v = _rezoom(p2p, basis_part, basis_full, kx, k_final, step)
+            C, p2p, v = _rezoom(p2p, bases, kx, k_final, step)
             tick("rezoom")
         else:
-            C, v = from_pointmap(p2p, C.shape[1])
+            C, v = _from_pointmap(p2p, bases, C.shape[1])
     return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, tick.timings)
 
 
-def _rezoom(p2p: torch.Tensor, basis_part, basis_full, k_init: int, k_final: int, step: int) -> tuple:
+def _from_pointmap(p2p: torch.Tensor, bases: tuple, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(C_xy, v)`` of a point map at full size ``k``, the part's size from its spectrum;
+    ``bases``: ``(Φ_x, m_x, λ_x, Φ_y, m_y, λ_y)``."""
+    Phx, mx, ex, Phy, my, ey = bases
+    ky = min(Phy.shape[1], estimate_rank(ey, ex[:k], method="spectrum"))
+    return Phy[:, :ky].T @ (my[:, None] * Phx[p2p, :k]), membership_from_pointmap(p2p, Phx[:, :k], mx, ex[:k], my)
+
+
+def _rezoom(p2p: torch.Tensor, bases: tuple, k_init: int, k_final: int, step: int) -> tuple:
     """``(C_xy, p2p_yx, v)``: the partial ZoomOut from ``k_init`` once more, started from the map
     that geodesic trilateration corrected. Trilateration is coarse (each vertex on its own, from
-    heat-method distances) and ZoomOut smooths it: on FAUST_r cuts 3.6 -> 2.6."""
-    ex, Phx, mx = basis_full.evals, basis_full.evecs, basis_full.mass
-    ey, Phy, my = (t.to(Phx) for t in (basis_part.evals, basis_part.evecs, basis_part.mass))
-    p2p = torch.as_tensor(p2p, dtype=torch.int64, device=Phx.device)
-    ky = min(Phy.shape[1], estimate_rank(ey, ex[:k_init], method="spectrum"))
-    C = Phy[:, :ky].T @ (my[:, None] * Phx[p2p, :k_init])
-    v = membership_from_pointmap(p2p, Phx[:, :k_init], mx, ex[:k_init], my)
+    heat-method distances) and ZoomOut smooths it: on FAUST_r cuts 3.6 -> 2.5."""
+    Phx, mx, ex, Phy, my, ey = bases
+    C, v = _from_pointmap(torch.as_tensor(p2p, dtype=torch.int64, device=Phx.device), bases, k_init)
     return partial_zoomout(C, Phx, mx, ex, Phy, my, ey, membership=v, k_final=k_final, step=step)
 
 
@@ -696,10 +695,10 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
             ``partial_wks(basis_part, basis_full)`` and no ``orient_ops``/``dcomm_ops`` are given
             (else the descriptors given), and selection
             needs both meshes (else one solve).
-        wks_candidates: with other features (a network's), also run the WKS candidates
-            (``candidates="auto"``: the given features' solve and two solves on
-            :func:`partial_wks` at ``k_init`` 30, from its 40th and 60th energies), so that the
-            selection can fall back on the classical descriptors where the features mislead.
+        wks_candidates: with other features (a network's), also run the classical candidates
+            (``candidates="auto"``: the given features' solve, the default :func:`partial_wks`
+            solve and those of :data:`AUTO_CANDIDATES`), so that the selection can fall back on
+            the classical descriptors where the features mislead.
         n_score_samples: farthest-point samples of the part for the distortion.
         w_orientation_score: weight of the orientation term in the score.
         extra_maps: ``{name: p2p_yx [n_y]}``, point maps found elsewhere (for example the part with
@@ -736,11 +735,9 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
     if auto and not wks_ok and not wks_candidates:  # other features (a network's): the single solve they were tuned for
         specs = [(None, None)]
     elif auto and not wks_ok:
-        # partial_wks's default energies (which the given features replace) and the upper ones;
-        # the low-energy candidate at k_init 40 is left out: on FAUST_r cuts it scored best
-        # while wrong against a network's better map (081 -> 082: 0.066 for an error of 24.6
-        # against 0.103 for 17.9).
-        specs = [(None, None), (None, 40), (30, 60)]
+        # The given features' solve, and every classical candidate: the default WKS energies
+        # (which the given features replace) among them.
+        specs = [(None, None), (None, 40), *AUTO_CANDIDATES[1:]]
     seen, runs = set(), []
     for k_init, first in specs:
         k_init = k_given if k_init is None else int(k_init)
@@ -781,7 +778,10 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         # Candidates are scored before this last ZoomOut: scored after it, a worse one won on
         # a FAUST_r cut (080 -> 081: 6.8 kept against 3.6).
         t = time.perf_counter()
-        C, p2p, v = _rezoom(best.p2p_part2full, basis_part, basis_full, k0, k_final, kwargs.get("step", 5))
+        Phx = basis_full.evecs
+        bases = (Phx, basis_full.mass, basis_full.evals,
+                 *(t.to(Phx) for t in (basis_part.evecs, basis_part.mass, basis_part.evals)))
+        C, p2p, v = _rezoom(best.p2p_part2full, bases, k0, k_final, kwargs.get("step", 5))
         best.p2p_part2full, best.fmap, best.membership = p2p.to(torch.int64), C, v
         best.timings["rezoom"] = time.perf_counter() - t
     return best
