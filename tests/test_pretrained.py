@@ -129,20 +129,22 @@ def test_adaptation_repairs_a_point_cloud_pair(faust_dir: Path):
 
 
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_partial.ckpt").exists(), reason="no shipped partial model in this build")
-def test_pretrained_partial_from_the_command_line(faust_dir: Path, tmp_path: Path):
-    """``torchfmap match PART FULL --partial --model pretrained_partial``: 090 cut by the partial
-    benchmark's plane (35.8 % of the area removed) onto 091: measured 1.85 (×100, exact, 300
-    points), against 5.04 for the classical partial path and 11.78 for the un-fine-tuned model."""
+def test_pretrained_partial_from_the_command_line(faust_dir: Path, tmp_path: Path, capsys):
+    """``torchfmap match PART FULL --partial --model pretrained_partial``: 081 holed by the partial
+    benchmark (3-6 holes, 21 % of the area removed) onto 082: measured 2.17 (×100, exact, 300
+    points), kept from the model's match of the part with its holes filled; the classical partial
+    path gives 41.65 there, as the classical pipeline does on the whole 081 -> 082 (41.48)."""
     from torchfmap.cli import main
     from torchfmap.data.partial import part_ground_truth, random_part
 
-    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_090", "tr_reg_091"))
-    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in ("tr_reg_090", "tr_reg_091"))
-    part = random_part(sa, "cut", seed=1901)
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_081", "tr_reg_082"))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in ("tr_reg_081", "tr_reg_082"))
+    part = random_part(sa, "holes", seed=2812)
     tfm.save_shape(part.shape, tmp_path / "part.off")
     out = tmp_path / "map.txt"
-    assert main(["match", str(tmp_path / "part.off"), str(faust_dir / "off" / "tr_reg_091.off"), "-o", str(out),
+    assert main(["match", str(tmp_path / "part.off"), str(faust_dir / "off" / "tr_reg_082.off"), "-o", str(out),
                  "--partial", "--model", "pretrained_partial"]) == 0
+    assert "filled-model" in capsys.readouterr().out  # the candidates are listed with their scores
     p2p = np.loadtxt(out, dtype=np.int64)
     assert p2p.shape == (part.shape.n_verts,)
     rows = part_ground_truth(ca, part.kept, sa.n_verts)

@@ -66,12 +66,12 @@ class MatchResult:
             ``"adapted"`` when test-time fine-tuning gave the kept map); with ``partial=True``,
             ``"partial"`` (a WKS solve was kept), ``"partial-model"`` (the network's features'
             solve) or ``"partial-filled"`` / ``"partial-model-filled"`` (the part with its holes
-            filled, matched as a whole shape).
+            filled, matched as a whole shape by the classical pipeline / the model).
         timings: seconds per stage.
         scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (with
             ``partial=True``: each candidate's metric distortion + orientation score,
             :func:`~torchfmap.fmap.partial.candidate_score`, keyed ``"wks"``/``"model"``,
-            ``"wks<energy>/k<k_init>"``, ``"filled"``); the lowest is kept.
+            ``"wks<energy>/k<k_init>"``, ``"filled"``, ``"filled-model"``); the lowest is kept.
         membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
             the source covers (``fmap_t2s`` is then ``[k_source, k_target]``, rectangular).
     """
@@ -233,9 +233,11 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     extra = {}
     if zoom and len(boundary_loops(Y.faces)) > 1:
         # A part with holes is nearly a whole shape once they are filled: the whole-shape matcher
-        # (with the model, if any) competes with the partial solves.
-        filled = match(fill_holes(Shape(Y.verts, Y.faces)), X, model=net, cache=False)
-        extra["filled"] = X.to_core[filled.p2p_s2t[:Y.n_verts]]
+        # competes with the partial solves, classical and, with a model, learned too (so that a
+        # model adds candidates to the classical ones and takes none away).
+        filled = PreparedShape(fill_holes(Shape(Y.verts, Y.faces)), cache=False)
+        for name, m in [("filled", None)] + ([("filled-model", net)] if net is not None else []):
+            extra[name] = X.to_core[match(filled, X, model=m, cache=False).p2p_s2t[:Y.n_verts]]
         tick("filled")
     with torch_threads(1):
         res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
@@ -247,9 +249,9 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     cands = res.candidates
     kept = next((c["name"] for c in cands if c["kept"]), "features")
     label = {"features": "model" if net is not None else "wks"}
-    method = "partial-model" if net is not None and kept == "features" else "partial"
-    out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu(),
-                      f"{method}-filled" if kept == "filled" else method, tick.timings)
+    method = {"filled": "partial-filled", "filled-model": "partial-model-filled"}.get(
+        kept, "partial-model" if net is not None and kept == "features" else "partial")
+    out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu(), method, tick.timings)
     if len(cands) > 1:
         out.scores = {label.get(c["name"], c["name"]): c["score"] for c in cands}
     out.membership = res.membership.detach().cpu().numpy()

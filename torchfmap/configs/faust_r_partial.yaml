@@ -1,10 +1,11 @@
-# Learned partial matching on FAUST_r: the shipped WKS model (configs/faust_r_wks.yaml) fine-tuned
-# on parts. Every training shape 000-079 also gives one plane cut (25-40 % of the area removed) and
-# one holed copy (3-6 holes, 10-25 %), prepared at its full shape's scale; each part is paired with
-# the other full training shapes and trained with the partial loss (slanted orthogonality
-# C C^T = diag(1_r, 0), r from the area ratio, and the part -> full soft-map coupling), mixed with
-# the full-to-full pairs of the original loss. Unsupervised: ground truth is never used.
-# Validation: parts of 080-099 matched to other full shapes of 080-099 (network alone).
+# Learned partial matching on FAUST_r (the shipped `pretrained_partial`): the shipped WKS model
+# (configs/faust_r_wks.yaml) fine-tuned on parts. Every training shape 000-079 also gives three
+# plane cuts (25-40 % of the area removed) and three holed copies (3-6 holes, 10-25 %), each
+# prepared at its full shape's scale and paired with the other full training shapes, trained with
+# the partial loss (slanted orthogonality C C^T = diag(1_r, 0), r from the area ratio, and the
+# part -> full soft-map coupling), mixed with the full-to-full pairs of the original loss.
+# Unsupervised: ground truth is never used. Validation: parts of 080-099 onto other full shapes of
+# 080-099 (network alone). 37 min on the 2-core CPU.
 name: faust_r_partial
 seed: 0
 out: runs/faust_r_partial
@@ -20,7 +21,7 @@ data:
   k_eig: 128
   input: wks
   n_wks: 128
-  partial: [cut, holes]
+  partial: [cut, holes, cut, holes, cut, holes]
   full_pairs: true
   num_workers: 2
 model:
@@ -43,7 +44,7 @@ model:
   scheduler: cosine
   lr_min_factor: 0.05
 trainer:
-  max_steps: 1500
+  max_steps: 3000
   gradient_clip_val: 1.0e+4
   val_check_interval: 250
   log_every_n_steps: 10
