@@ -361,3 +361,23 @@ def test_holed_part_gets_the_filled_candidate():
     assert (res.method == "partial-filled") == (min(res.scores, key=res.scores.get) == "filled")
     err = np.linalg.norm(s.verts[res.p2p_s2t] - s.verts[part.kept], axis=1) / np.sqrt(s.area())
     assert np.median(err) < 0.03, np.median(err)
+
+
+def test_boundary_loops_refuses_a_pinched_boundary():
+    from torchfmap.data.partial import boundary_loops
+
+    fan = np.array([[0, 1, 2], [0, 3, 4]])  # two triangles meeting at vertex 0 only
+    with pytest.raises(ValueError, match="pinches"):
+        boundary_loops(fan)
+    loops = boundary_loops(np.array([[0, 1, 2]]))
+    assert len(loops) == 1 and sorted(loops[0].tolist()) == [0, 1, 2]
+
+
+def test_point_cloud_part_completes_without_the_filled_candidate():
+    import torchfmap as tfm
+    from torchfmap.data.synthetic import articulated_body
+
+    s = articulated_body(resolution=2)
+    part = holes(s, 4, 0.15, seed=3)
+    res = tfm.match(Shape(part.shape.verts, None), s, partial=True, k_init=20, k_final=60)
+    assert res.p2p_s2t.shape == (part.shape.n_verts,) and "filled" not in (res.scores or {})

@@ -231,7 +231,11 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
         dy, dx = fy, fx
     tick("features")
     extra = {}
-    if zoom and len(boundary_loops(Y.faces)) > 1:
+    try:
+        holed = Y.faces is not None and len(boundary_loops(Y.faces)) > 1
+    except ValueError:  # a boundary that pinches at a vertex: no fan closes it, so no filled candidate
+        holed = False
+    if zoom and holed:
         # A part with holes is nearly a whole shape once they are filled: the whole-shape matcher
         # competes with the partial solves, classical and, with a model, learned too (so that a
         # model adds candidates to the classical ones and takes none away).
