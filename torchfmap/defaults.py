@@ -64,6 +64,9 @@ PARTIAL_BASIS = 200
 #: Rounds of geodesic trilateration after the partial ZoomOut
 #: (:func:`torchfmap.fmap.distances.geodesic_refine`; 0 turns it off).
 PARTIAL_GEODESIC_ITERS = 4
+#: With a model on a point cloud, the learned map is corrected by geodesic trilateration and then
+#: refined by ZoomOut again from this size.
+POINT_CLOUD_REZOOM_FROM = 30
 #: The matcher's options that apply to partial matching (it has its own energy and weights).
 PARTIAL_OPTIONS = ("k_init", "k_final", "step", "refine", "zoomout_samples")
 

@@ -30,11 +30,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS, PARTIAL_K_FINAL, PARTIAL_K_INIT,
-                       check_partial_options, classical_basis_size, resolve_options)
+from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS, PARTIAL_K_FINAL,
+                       PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, check_partial_options, classical_basis_size,
+                       resolve_options)
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input, turn_input
 from .fmap.convert import adjoint_fmap_to_pointmap
+from .fmap.distances import geodesic_refine
 from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import icp_refine, zoomout
 from .fmap.solve import solve_fmap
@@ -436,6 +438,17 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     C, p2p = refined[best]
     tick("refine" if zoom is not None else "pointmap")
     with_adapted = adapted is not None and adapted.improved
+    if zoom is not None and (X.faces is None or Y.faces is None) and not (with_adapted and best == 1):
+        # On a point cloud the mesh-trained features misplace whole regions (the point-cloud
+        # Laplacian is not the one they were trained on); geodesic trilateration moves them back
+        # and ZoomOut smooths what it leaves coarse (FAUST_r point clouds: benchmarks/RESULTS.md).
+        # A kept adapted map is left as it is: trilateration on it measured worse (5.68 against 4.99).
+        p2p = torch.as_tensor(geodesic_refine(p2p.cpu().numpy(), Y.verts, Y.faces, X.verts, X.faces), device=device)
+        k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
+        C0 = by.evecs[:, :k0].T @ (by.mass[:, None] * bx.evecs[p2p, :k0])
+        C, p2p = zoomout(C0, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
+                         landmarks=held, return_p2p=True)
+        tick("geodesic")
     result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "adapted" if with_adapted and best == 1 else "model",
                          tick.timings)
     if with_adapted:

@@ -28,11 +28,14 @@ def _np(a, dtype=np.float64) -> np.ndarray:
     return np.asarray(a.detach().cpu() if isinstance(a, torch.Tensor) else a, dtype=dtype)
 
 
-def heat_solver(verts, faces):
-    """A prefactored heat-method distance solver (``potpourri3d.MeshHeatMethodDistanceSolver``) of
-    a mesh ``verts [n, 3]``, ``faces [m, 3]`` (arrays or tensors); share it between calls."""
+def heat_solver(verts, faces=None):
+    """A prefactored heat-method distance solver of a mesh ``verts [n, 3]``, ``faces [m, 3]``
+    (``potpourri3d.MeshHeatMethodDistanceSolver``) or, with ``faces`` ``None``, of a point cloud
+    (``potpourri3d.PointCloudHeatSolver``, on its tufted Laplacian); share it between calls."""
     import potpourri3d as pp3d
 
+    if faces is None:
+        return pp3d.PointCloudHeatSolver(_np(verts))
     return pp3d.MeshHeatMethodDistanceSolver(_np(verts), _np(faces, np.int64))
 
 
@@ -78,7 +81,8 @@ def geodesic_refine(p2p_yx: np.ndarray | torch.Tensor, verts_y, faces_y, verts_x
     Args:
         p2p_yx: ``[n_y]`` int, for each ``Y`` vertex its ``X`` vertex (array or tensor).
         verts_y ``[n_y, 3]``, faces_y ``[m_y, 3]``, verts_x ``[n_x, 3]``, faces_x ``[m_x, 3]``: the
-            meshes, at one scale (a part prepared at its full shape's scale).
+            meshes, at one scale (a part prepared at its full shape's scale); faces ``None`` for a
+            point cloud.
         n_anchors: farthest-point anchors on ``Y``; n_iter: rounds; keep: the trusted fraction.
         weights_y: ``[n_y]`` (for example :func:`~torchfmap.fmap.partial.boundary_weights`):
             anchors are drawn where it exceeds 0.5 (away from a part's cut), all vertices when
