@@ -108,9 +108,8 @@ def test_prealign_rescues_a_turned_target(faust_dir: Path):
         match_with_model(sa, turned, "faust_r_xyz", prealign=True, refine="none")
 
 
-def test_point_clouds_get_the_trilateration(faust_dir: Path):
-    """082 -> 090 as face-less point clouds: the mesh-trained model's map gave 14.9 (measured)
-    before geodesic trilateration + ZoomOut again; 2.7 after (measured)."""
+def _point_cloud_error(faust_dir: Path, **options) -> tuple[float, object]:
+    """082 -> 090 as face-less point clouds matched with ``options``: (mean error ÷ √area, result)."""
     import warnings
 
     from torchfmap.shape import ShapeWarning
@@ -121,9 +120,15 @@ def test_point_clouds_get_the_trilateration(faust_dir: Path):
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ShapeWarning)  # one duplicate point merged
-        res = tfm.match(pa, pb, model="pretrained")
+        res = match_with_model(pa, pb, "pretrained", **options)
+    return evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean(), res
+
+
+def test_point_clouds_get_the_trilateration(faust_dir: Path):
+    """082 -> 090 as face-less point clouds: the mesh-trained model's map gave 14.9 (measured)
+    before geodesic trilateration + ZoomOut again; 2.7 after (measured)."""
+    err, res = _point_cloud_error(faust_dir)
     assert "geodesic" in res.timings
-    err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean()
     assert err < 0.05, err
 
 
@@ -132,19 +137,8 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
     without ground truth. Before point clouds got geodesic trilateration, adaptation took this pair
     from 13.9 to 2.1; trilateration alone now gives 2.40, and the adapted map (kept, then left
     without trilateration) 2.13 (measured): adaptation must not undo the repair."""
-    import warnings
-
-    from torchfmap.shape import ShapeWarning
-
-    a, b = "tr_reg_082", "tr_reg_090"
-    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
-    pa, pb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
-    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ShapeWarning)  # one duplicate point merged
-        plain = match_with_model(pa, pb, "pretrained")
-        adapted = match_with_model(pa, pb, "pretrained", finetune_steps=30)
-    e_plain, e_adapted = (evaluate_pairs({0: (sb, None)}, [(0, r.p2p_s2t, ca, cb)])[0].mean() for r in (plain, adapted))
+    e_plain, _ = _point_cloud_error(faust_dir)
+    e_adapted, adapted = _point_cloud_error(faust_dir, finetune_steps=30)
     if adapted.scores:  # adaptation gave a candidate: the kept one is the lower score
         assert (adapted.method == "adapted") == (adapted.scores["adapted"] < adapted.scores["model"])
     assert e_plain < 0.05 and e_adapted < e_plain + 0.005, (e_plain, e_adapted)
