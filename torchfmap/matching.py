@@ -35,7 +35,7 @@ from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIA
                        resolve_options)
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input, turn_input
-from .fmap.convert import adjoint_fmap_to_pointmap
+from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
 from .fmap.distances import geodesic_refine
 from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import icp_refine, zoomout
@@ -445,7 +445,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         # A kept adapted map is left as it is: trilateration on it measured worse (5.68 against 4.99).
         p2p = torch.as_tensor(geodesic_refine(p2p.cpu().numpy(), Y.verts, Y.faces, X.verts, X.faces), device=device)
         k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
-        C0 = by.evecs[:, :k0].T @ (by.mass[:, None] * bx.evecs[p2p, :k0])
+        C0 = pointmap_to_fmap(p2p, bx.evecs[:, :k0], by.evecs[:, :k0], by.mass)
         C, p2p = zoomout(C0, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
                          landmarks=held, return_p2p=True)
         tick("geodesic")

@@ -62,7 +62,7 @@ import torch
 from ..defaults import PARTIAL_GEODESIC_ITERS, PARTIAL_K_FINAL, PARTIAL_K_INIT
 from ..operators import face_areas
 from ..timing import StageTimer
-from .convert import knn
+from .convert import knn, pointmap_to_fmap
 from .distances import _np, geodesic_anchors, geodesic_refine, heat_solver, metric_distortion
 from .solve import (
     _effective_descriptors,
@@ -571,9 +571,9 @@ def _match_partial_one(
     """
     tick = StageTimer()
 
-    ex, Phx, mx = basis_full.evals, basis_full.evecs, basis_full.mass
+    bases = _bases(basis_part, basis_full)
+    Phx, mx, ex, Phy, my, ey = bases
     dt, dev = Phx.dtype, Phx.device
-    ey, Phy, my = (t.to(device=dev, dtype=dt) for t in (basis_part.evals, basis_part.evecs, basis_part.mass))
     desc_full, desc_part = desc_full.to(device=dev, dtype=dt), desc_part.to(device=dev, dtype=dt)
     k_init = min(k_init, Phx.shape[1])
     ratio = area_ratio(my, mx)
@@ -584,7 +584,6 @@ def _match_partial_one(
     if weights_part is not None:
         weights_part = weights_part.to(device=dev, dtype=dt)
     meshes = (verts_part, faces_part, verts_full, faces_full)
-    bases = (Phx, mx, ex, Phy, my, ey)
     if p2p_init is not None:
         p2p = torch.as_tensor(p2p_init, dtype=torch.int64, device=dev)
         if p2p.shape != (Phy.shape[0],):
@@ -610,12 +609,20 @@ def _match_partial_one(
     return PartialResult(p2p.to(torch.int64), C, v, ky, ratio, tick.timings)
 
 
+def _bases(basis_part, basis_full) -> tuple:
+    """``(Φ_x, m_x, λ_x, Φ_y, m_y, λ_y)``: both bases' tensors, the part's on the full basis' dtype
+    and device."""
+    Phx = basis_full.evecs
+    return (Phx, basis_full.mass, basis_full.evals,
+            *(a.to(device=Phx.device, dtype=Phx.dtype) for a in (basis_part.evecs, basis_part.mass, basis_part.evals)))
+
+
 def _from_pointmap(p2p: torch.Tensor, bases: tuple, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``(C_xy, v)`` of a point map at full size ``k``, the part's size from its spectrum;
-    ``bases``: ``(Φ_x, m_x, λ_x, Φ_y, m_y, λ_y)``."""
+    ``bases``: :func:`_bases`."""
     Phx, mx, ex, Phy, my, ey = bases
     ky = min(Phy.shape[1], estimate_rank(ey, ex[:k], method="spectrum"))
-    return Phy[:, :ky].T @ (my[:, None] * Phx[p2p, :k]), membership_from_pointmap(p2p, Phx[:, :k], mx, ex[:k], my)
+    return pointmap_to_fmap(p2p, Phx[:, :k], Phy[:, :ky], my), membership_from_pointmap(p2p, Phx[:, :k], mx, ex[:k], my)
 
 
 def _rezoom(p2p: torch.Tensor, bases: tuple, k_init: int, k_final: int, step: int) -> tuple:
@@ -746,14 +753,14 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
             seen.add((k_init, first))
             runs.append((k_init, first))
     solvers = (heat_solver(*meshes[:2]), heat_solver(*meshes[2:]))
-    prepared = _prepared_meshes(*meshes)
+    if kwargs.get("weights_part") is None:  # once for every candidate and the anchors
+        kwargs["weights_part"] = boundary_weights(*meshes[:2], radius=kwargs.get("boundary_radius", 0.1))
     if kwargs.get("geodesic_iters", PARTIAL_GEODESIC_ITERS) > 0 and "anchors" not in kwargs:
-        w = kwargs.get("weights_part")
-        w = boundary_weights(*meshes[:2], radius=kwargs.get("boundary_radius", 0.1)) if w is None else w
-        kwargs["anchors"] = geodesic_anchors(_np(meshes[0]), solvers[0], weights_y=w)
+        kwargs["anchors"] = geodesic_anchors(_np(meshes[0]), solvers[0], weights_y=kwargs["weights_part"])
     kwargs.setdefault("solvers", solvers)
     if len(runs) == 1 and not extra:
         return _match_partial_one(basis_part, basis_full, desc_part, desc_full, k_init=runs[0][0], **kwargs)
+    prepared = _prepared_meshes(*meshes)
     best, best_score, report = None, math.inf, []
     jobs = [("features" if f is None else f"wks{f}/k{k}", k, f, None) for k, f in runs]
     jobs += [(name, k_given, None, m) for name, m in extra.items()]
@@ -778,10 +785,7 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         # Candidates are scored before this last ZoomOut: scored after it, a worse one won on
         # a FAUST_r cut (080 -> 081: 6.8 kept against 3.6).
         t = time.perf_counter()
-        Phx = basis_full.evecs
-        bases = (Phx, basis_full.mass, basis_full.evals,
-                 *(t.to(Phx) for t in (basis_part.evecs, basis_part.mass, basis_part.evals)))
-        C, p2p, v = _rezoom(best.p2p_part2full, bases, k0, k_final, kwargs.get("step", 5))
+        C, p2p, v = _rezoom(best.p2p_part2full, _bases(basis_part, basis_full), k0, k_final, kwargs.get("step", 5))
         best.p2p_part2full, best.fmap, best.membership = p2p.to(torch.int64), C, v
         best.timings["rezoom"] = time.perf_counter() - t
     return best
