@@ -153,6 +153,34 @@ def test_zoomout_does_not_increase_error_on_faust_pair(faust_dir):
     assert e1 < 0.03  # a good pair: ZoomOut lands well under 3 (×100)
 
 
+def test_two_solve_sizes_compete_and_the_more_isometric_map_is_kept(faust_dir):
+    """FAUST_r 081 → 082: the size-20 solve swaps the legs and turns the body (error ~40), the
+    size-30 one does not; the default solves both and keeps the map with the smaller ‖CᵀC − I‖."""
+    a, b = "tr_reg_081", "tr_reg_082"
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    rows = np.linspace(0, ca.size - 1, 200).round().astype(np.int64)
+    X, Y = tfm.prepare(sb), tfm.prepare(sa)
+    one = match_shapes(Y, X, k_init=20)
+    both = match_shapes(Y, X)
+    assert one.scores == {} and set(both.scores) == {"k20", "k30"}
+    assert both.scores["k30"] < both.scores["k20"]
+    e_one, e_both = (100 * evaluate_pairs({0: (sb, None)}, [(0, r.p2p_s2t, ca[rows], cb[rows])])[0].mean()
+                     for r in (one, both))
+    assert e_one > 20 and e_both < 2.5
+
+
+def test_solve_sizes_are_checked():
+    from torchfmap.defaults import init_sizes
+
+    assert init_sizes(20) == (20,) and init_sizes("20,30") == (20, 30) and init_sizes([10, 40]) == (10, 40)
+    for bad, what in (("20,x", "sizes such as"), ((20, 20), "twice"), (0, "at least 1"), ((), "at least 1")):
+        with pytest.raises(ValueError, match=what):
+            init_sizes(bad)
+    with pytest.raises(ValueError, match="one k_init"):
+        tfm.match(articulated_body(resolution=1), articulated_body(resolution=1), partial=True, k_init=(20, 30))
+
+
 def test_orthogonality_error_ranks_maps(make_bumpy_sphere):
     """Zero for the identity, small for a near-isometric map, large for a scrambled one; and
     select_pointmap keeps the good candidate."""

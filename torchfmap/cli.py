@@ -29,7 +29,7 @@ import numpy as np
 
 from .defaults import (CLASSICAL_DEFAULTS, CZO_DEFAULTS, MATCH_BASES, MODEL_BASIS_GUESS, MODEL_DEFAULTS,
                        PARTIAL_BASIS, REFINE_DEFAULTS, SYMMETRY_K_FINAL, check_partial_options, classical_basis_size,
-                       resolve_options)
+                       init_sizes, resolve_options)
 
 __all__ = ["main", "read_map_file", "read_landmarks_file", "read_values_file", "CLIError"]
 
@@ -231,10 +231,21 @@ def _add_picture_arguments(p: argparse.ArgumentParser, output: str, up_help: str
     p.add_argument("--up", default="y", choices=["x", "y", "z"], help=up_help)
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    """``--k-init``: one size or comma-separated sizes."""
+    try:
+        return init_sizes(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _add_match_options(p: argparse.ArgumentParser) -> None:
     c, r = CLASSICAL_DEFAULTS, REFINE_DEFAULTS
     g = p.add_argument_group("classical pipeline (refused with --model)")
-    g.add_argument("--k-init", type=int, metavar="K", help=f"size of the solved map (default {c['k_init']})")
+    g.add_argument("--k-init", type=_sizes, metavar="K[,K...]",
+                   help="size of the solved map; several sizes, comma-separated, are each solved and refined and the "
+                        f"map closest to an isometry is kept (default {','.join(map(str, c['k_init']))}; with --partial "
+                        "one size, default 30)")
     g.add_argument("--descriptors", choices=["wks", "hks", "wks+hks"], help=f"spectral descriptors (default {c['descriptors']})")
     g.add_argument("--w-desc", type=float, metavar="W", help=f"descriptor preservation weight (default {c['w_desc']:g})")
     g.add_argument("--w-lap", type=float, metavar="W", help=f"Laplacian commutativity weight (default {c['w_lap']:g})")

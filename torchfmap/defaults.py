@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-#: Options of the classical path and their defaults (WKS, k = 20 with orientation, ZoomOut to 100).
-CLASSICAL_DEFAULTS = dict(descriptors="wks", n_descr=100, descr_step=5, k_init=20, w_desc=1.0, w_lap=1e-2,
+#: Options of the classical path and their defaults (WKS, maps of size 20 and 30 with orientation,
+#: each refined by ZoomOut to 100, the one closer to an isometry kept).
+CLASSICAL_DEFAULTS = dict(descriptors="wks", n_descr=100, descr_step=5, k_init=(20, 30), w_desc=1.0, w_lap=1e-2,
                           w_dcomm=1e-1, w_orient=1.0, mask="resolvent", basis="laplacian")
 #: Bases the classical path can solve and refine in (:mod:`torchfmap.bases`; the Hamiltonian and the
 #: localized harmonics need a region on each shape, so they are reached from Python only).
@@ -49,10 +50,27 @@ def resolve_options(with_model: bool, given: dict[str, Any]) -> dict[str, Any]:
     return opts
 
 
+def init_sizes(k_init: Any) -> tuple[int, ...]:
+    """The classical solve's sizes as a tuple: ``k_init`` is one size (an int) or several (a
+    sequence, or a string such as ``"20,30"``); each must be at least 1."""
+    if isinstance(k_init, str):
+        parts = [p for p in k_init.replace(",", " ").split() if p]
+        try:
+            k_init = [int(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"k_init must be sizes such as 20 or 20,30, got {k_init!r}") from None
+    sizes = tuple(int(k) for k in (k_init if isinstance(k_init, (list, tuple)) else [k_init]))
+    if not sizes or min(sizes) < 1:
+        raise ValueError(f"k_init must be at least 1, got {k_init}")
+    if len(set(sizes)) < len(sizes):
+        raise ValueError(f"k_init lists a size twice: {k_init}")
+    return sizes
+
+
 def classical_basis_size(opts: dict[str, Any]) -> int:
     """The eigenpairs the classical path needs with resolved options ``opts``: ZoomOut's final
-    size, or the solved map's size without ZoomOut."""
-    return int(opts["k_final"]) if opts["refine"] == "zoomout" else int(opts["k_init"])
+    size, or the largest solved map's size without ZoomOut."""
+    return int(opts["k_final"]) if opts["refine"] == "zoomout" else max(init_sizes(opts["k_init"]))
 
 
 #: The partial path (:func:`torchfmap.fmap.partial.match_partial`): the target side of the solved

@@ -1,7 +1,7 @@
 """One matcher for every path: features, then the solve, then refinement, then selection.
 
     import torchfmap as tfm
-    res = tfm.match("a.off", "b.off")                          # classical: WKS → solve (k=20) → ZoomOut 20→100
+    res = tfm.match("a.off", "b.off")                          # classical: WKS → solve (k=20, 30) → ZoomOut →100
     res = tfm.match("a.off", "b.off", model="pretrained")      # learned: network → regularised solve → ZoomOut
     res.p2p_s2t                                                # [n_source] target vertex of each source vertex
     res.fmap_t2s                                               # C: target coefficients → source coefficients
@@ -32,7 +32,7 @@ import torch
 
 from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS, PARTIAL_K_FINAL,
                        PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, check_partial_options, classical_basis_size,
-                       resolve_options)
+                       init_sizes, resolve_options)
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input, turn_input
 from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
@@ -70,7 +70,8 @@ class MatchResult:
             solve) or ``"partial-filled"`` / ``"partial-model-filled"`` (the part with its holes
             filled, matched as a whole shape by the classical pipeline / the model).
         timings: seconds per stage.
-        scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (with
+        scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (the classical
+            solve sizes keyed ``"k<size>"``; with
             ``partial=True``: each candidate's metric distortion + orientation score,
             :func:`~torchfmap.fmap.partial.candidate_score`, keyed ``"wks"``/``"model"``,
             ``"wks<energy>/k<k_init>"``, ``"filled"``, ``"filled-model"``); the lowest is kept.
@@ -104,7 +105,9 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
             checkpoint path, or a :class:`~torchfmap.nn.FMapNet` (see :func:`~torchfmap.load_model`).
 
     Classical options (refused with a model): descriptors (``"wks"``, ``"hks"``, ``"wks+hks"``),
-    n_descr, descr_step (energies and the stride kept), k_init (size of the solved map), w_desc,
+    n_descr, descr_step (energies and the stride kept), k_init (size of the solved map, or several
+    sizes: each is solved and refined, and the point map closest to an isometry, by the smallest
+    ``‖CᵀC − I‖`` in the final basis, is kept; ``MatchResult.scores`` keys them ``"k<size>"``), w_desc,
     w_lap, w_dcomm, w_orient (weights of descriptor preservation, Laplacian commutativity with
     ``mask`` ``"resolvent"``/``"difference"``, descriptor commutativity, orientation preservation,
     Ren et al. 2018), basis (the basis the map is solved and refined in: ``"laplacian"``, or
@@ -171,8 +174,10 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         X = prepare(target, cache=cache)
         Y = _at_scale(source, X, cache)
         tick("prepare")
-        res = _partial(X, Y, None if model is None else load_model(model), o, tick,
-                       PARTIAL_K_INIT if k_init is None else int(k_init))
+        sizes = (PARTIAL_K_INIT,) if k_init is None else init_sizes(k_init)
+        if len(sizes) > 1:
+            raise ValueError(f"partial matching solves one map: give one k_init, not {len(sizes)} ({k_init})")
+        res = _partial(X, Y, None if model is None else load_model(model), o, tick, sizes[0])
         res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]
         res.membership = res.membership[X.to_core]
         return res
@@ -181,8 +186,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     tick("prepare")
     lm = None if landmarks is None else landmark_vertices(landmarks, Y, X)
     if model is None:
-        C, p2p = _classical(X, Y, o, tick, lm)
-        res = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "classical", tick.timings)
+        C, p2p, scores = _classical(X, Y, o, tick, lm)
+        res = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "classical", tick.timings, scores)
     else:
         res = _learned(X, Y, load_model(model), o, tick, lm)
     res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]  # every vertex as given (identity for clean shapes)
@@ -264,23 +269,23 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     return out
 
 
-def _classical_sizes(o: dict[str, Any]) -> tuple[int, int]:
-    """``(k_init, k_basis)``: the solved map's size and the basis the classical path needs."""
-    k_init = int(o["k_init"])
-    if k_init < 1:
-        raise ValueError(f"k_init must be at least 1, got {k_init}")
+def _classical_sizes(o: dict[str, Any]) -> tuple[tuple[int, ...], int]:
+    """``(k_inits, k_basis)``: the solved maps' sizes (one solve per size) and the basis the
+    classical path needs."""
+    k_inits = init_sizes(o["k_init"])
+    k_top = max(k_inits)
     if o["refine"] == "zoomout":
-        if int(o["k_final"]) < k_init:
-            raise ValueError(f"k_final ({o['k_final']}) must be at least k_init ({k_init})")
+        if int(o["k_final"]) < k_top:
+            raise ValueError(f"k_final ({o['k_final']}) must be at least k_init ({k_top})")
     if o["w_dcomm"] > 0 or o["w_orient"] > 0:
         # The operator terms make solve_fmap build dense k_init² × k_init² systems (a few at once):
         # refuse sizes that cannot fit in memory instead of being killed by the OS.
-        need, phys = 4 * 8 * k_init**4, _physical_memory()
+        need, phys = 4 * 8 * k_top**4, _physical_memory()
         if phys is not None and need > 0.8 * phys:
-            raise ValueError(f"k_init {k_init} needs about {need / 2**30:.0f} GiB for the dense solve of the "
+            raise ValueError(f"k_init {k_top} needs about {need / 2**30:.0f} GiB for the dense solve of the "
                              f"commutativity/orientation terms but this machine has {phys / 2**30:.0f} GiB; use a "
                              "smaller k_init (typically 20-60, ZoomOut grows the map) or w_dcomm = w_orient = 0")
-    return k_init, classical_basis_size(o)
+    return k_inits, classical_basis_size(o)
 
 
 def _physical_memory() -> int | None:
@@ -311,10 +316,12 @@ def _landmark_descriptors(s: PreparedShape, idx: np.ndarray, k: int) -> torch.Te
 
 def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: StageTimer,
                lm: tuple[np.ndarray, np.ndarray] | None = None):
-    """``(C [k, k], p2p [n_y])`` of the classical pipeline (float64); ``lm``: landmark vertices
-    ``(on Y, on X)`` of the prepared shapes."""
-    k_init, k_basis = _classical_sizes(o)
-    _check_sizes(k_basis, "k_final" if k_basis > k_init else "k_init", X, Y)
+    """``(C [k, k], p2p [n_y], scores)`` of the classical pipeline (float64); ``lm``: landmark
+    vertices ``(on Y, on X)`` of the prepared shapes. One map is solved and refined per size in
+    ``o["k_init"]``; with several, the one whose point map is closest to an isometry (smallest
+    ``‖CᵀC − I‖`` in the final basis) is kept and ``scores`` holds each one's, keyed ``"k<size>"``."""
+    k_inits, k_basis = _classical_sizes(o)
+    _check_sizes(k_basis, "k_final" if k_basis > max(k_inits) else "k_init", X, Y)
     ensure_bases([X, Y], k_basis)
     laplacian = o["basis"] == "laplacian"
     if laplacian:
@@ -324,12 +331,29 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
 
         bx, by = other_basis(X, o["basis"], k_basis), other_basis(Y, o["basis"], k_basis)
     tick("bases")
-    bx0, by0 = bx.truncate(k_init), by.truncate(k_init)
     spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), k_basis)
     dx, dy = X.descriptors(*spec), Y.descriptors(*spec)
+    marks = None if lm is None else (_landmark_descriptors(X, lm[1], k_basis), _landmark_descriptors(Y, lm[0], k_basis))
+    tick("descriptors")
+    samples = _sample_sets(X, Y, o["zoomout_samples"]) if o["refine"] == "zoomout" else None
+    maps = [_classical_one(X, Y, bx, by, (dx, dy), k_init, o, tick, lm, marks, samples) for k_init in k_inits]
+    if len(maps) == 1:
+        return maps[0][0], maps[0][1], {}
+    best, scores = select_pointmap([p for _, p in maps], bx.evecs[:, :k_basis], by.evecs[:, :k_basis], by.mass)
+    tick("select")
+    return maps[best][0], maps[best][1], {f"k{k}": v for k, v in zip(k_inits, scores)}
+
+
+def _classical_one(X: PreparedShape, Y: PreparedShape, bx, by, descr: tuple[torch.Tensor, torch.Tensor], k_init: int,
+                   o: dict[str, Any], tick: StageTimer, lm, marks, samples):
+    """``(C, p2p)``: one solve of size ``k_init`` of the descriptors ``descr`` (on X, on Y) and the
+    landmark wave kernels ``marks``, then its refinement in the bases ``bx``, ``by``."""
+    bx0, by0 = bx.truncate(k_init), by.truncate(k_init)
+    spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), bx.evecs.shape[1])
+    dx, dy = descr
     dcomm = orient = None
     with_orient = o["w_orient"] > 0 and X.faces is not None and Y.faces is not None  # point clouds: no orientation
-    if laplacian:  # the prepared shapes keep these operators between matches
+    if o["basis"] == "laplacian":  # the prepared shapes keep these operators between matches
         if o["w_dcomm"] > 0:
             dcomm = (X.commutativity_operators(*spec, k_init), Y.commutativity_operators(*spec, k_init))
         if with_orient:
@@ -341,21 +365,20 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
             dcomm = tuple(descriptor_commutativity_operators(d, b.evecs, b.mass) for d, b in ((dx, bx0), (dy, by0)))
         if with_orient:
             orient = tuple(orientation_operators(s.verts, s.faces, d, b.evecs) for s, d, b in ((X, dx, bx0), (Y, dy, by0)))
-    points = None
+    points = held = None
     if lm is not None:
-        dx = torch.cat([dx, _landmark_descriptors(X, lm[1], k_basis)], 1)
-        dy = torch.cat([dy, _landmark_descriptors(Y, lm[0], k_basis)], 1)
+        dx, dy = torch.cat([dx, marks[0]], 1), torch.cat([dy, marks[1]], 1)
         points = (bx0.evecs[torch.as_tensor(lm[1])], by0.evecs[torch.as_tensor(lm[0])])
+        held = (torch.as_tensor(lm[1]), torch.as_tensor(lm[0]))
     ax, ay = bx0.project(dx), by0.project(dy)
-    tick("descriptors")
     C = solve_fmap(ax, ay, bx0.evals, by0.evals, w_desc=o["w_desc"], w_lap=o["w_lap"], mask=o["mask"],
                    w_dcomm=o["w_dcomm"], dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient,
                    w_points=LANDMARK_WEIGHT, points=points)
     tick("solve")
-    held = None if lm is None else (torch.as_tensor(lm[1]), torch.as_tensor(lm[0]))
     if o["refine"] == "zoomout":
-        C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_basis, int(o["step"]),
-                         samples=_sample_sets(X, Y, o["zoomout_samples"]), landmarks=held, return_p2p=True)
+        k_basis = bx.evecs.shape[1]
+        C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_basis, int(o["step"]), samples=samples,
+                         landmarks=held, return_p2p=True)
     elif o["refine"] == "icp":
         C = icp_refine(C, bx0.evecs, by0.evecs, int(o["icp_iters"]))
         p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
@@ -454,7 +477,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     if with_adapted:
         result.scores = {"model": scores[0], "adapted": scores[1]}
     if classical is not None:
-        C_c, p2p_c = _classical(X, Y, classical, tick, lm)
+        C_c, p2p_c, _ = _classical(X, Y, classical, tick, lm)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
         bx, by = X.basis(k_s), Y.basis(k_s)
         best, vals = select_pointmap([torch.as_tensor(result.p2p_s2t), p2p_c.cpu()], bx.evecs, by.evecs, by.mass)
