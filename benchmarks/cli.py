@@ -5,11 +5,12 @@
 Rows (each time is the median of ``--runs`` runs of a whole process, the two commands of a row
 alternating so that drift on a shared machine hits both):
 
-1. ``torchfmap match A B -o map.txt`` (classical) against a fresh-process pyFM script doing the
-   same work: load, WKS (100 energies, every 5th), K = 20 solve with orientation, ZoomOut 20 → 100
-   in steps of 5, write;
+1. ``torchfmap match A B -o map.txt`` (classical: two solves, of size 20 and 30) and the same with
+   ``--k-init 20`` (one solve) against a fresh-process pyFM script doing the single-solve work:
+   load, WKS (100 energies, every 5th), K = 20 solve with orientation, ZoomOut 20 → 100 in steps
+   of 5, write;
 2. ``torchfmap match ... --model pretrained`` against row 1's classical command;
-3. ``torchfmap match --pairs FILE -o DIR`` over all ordered pairs of ``--batch`` shapes, per pair,
+3. ``torchfmap match --pairs FILE -o DIR`` (and with ``--k-init 20``) over all ordered pairs of ``--batch`` shapes, per pair,
    against pyFM looping over the same pairs in one process (each mesh loaded and its basis
    solved once, on both sides);
 4. ``torchfmap --help``.
@@ -21,12 +22,13 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -69,7 +71,8 @@ def paired(a, b, runs: int) -> tuple[float, float]:
     for _ in range(runs):
         ta.append(a())
         tb.append(b())
-    return statistics.median(ta), statistics.median(tb)
+    # (not the statistics module: benchmarks/statistics.py shadows it when this folder is on the path)
+    return float(np.median(ta)), float(np.median(tb))
 
 
 def main() -> int:
@@ -101,8 +104,11 @@ def main() -> int:
             classical = lambda: timed(cli + ["match", src, tgt, "-o", str(work / "m.txt")], env, cache)  # noqa: E731
             pyfm = lambda: timed([sys.executable, str(work / "pyfm.py"), str(work / "one.txt"), str(work / "pyfm_out")])  # noqa: E731
             model = lambda: timed(cli + ["match", src, tgt, "-o", str(work / "m.txt"), "--model", "pretrained"], env, cache)  # noqa: E731
+            single = lambda: timed(cli + ["match", src, tgt, "-o", str(work / "m.txt"), "--k-init", "20"], env, cache)  # noqa: E731
             tc, tp = paired(classical, pyfm, args.runs)
             rows.append((f"classical match, {label}", tc, "pyFM fresh process", tp, tp / tc))
+            ts, tp1 = paired(single, pyfm, args.runs)
+            rows.append((f"classical --k-init 20, {label}", ts, "pyFM fresh process", tp1, tp1 / ts))
             tm, tc2 = paired(model, classical, args.runs)
             rows.append((f"--model pretrained, {label}", tm, "classical match", tc2, tm / tc2))
         batch = work / "pairs.txt"
@@ -111,7 +117,9 @@ def main() -> int:
         n = len(batch_pairs)
         tb = timed(cli + ["match", "--pairs", str(batch), "-o", str(work / "out")], env, cache) / n
         tpb = timed([sys.executable, str(work / "pyfm.py"), str(batch), str(work / "pyfm_batch")]) / n
+        tb1 = timed(cli + ["match", "--pairs", str(batch), "-o", str(work / "out"), "--k-init", "20"], env, cache) / n
         rows.append((f"match --pairs, {n} pairs of {args.batch} shapes, per pair", tb, "pyFM loop in one process, per pair", tpb, tpb / tb))
+        rows.append(("match --pairs --k-init 20, per pair", tb1, "pyFM loop in one process, per pair", tpb, tpb / tb1))
         th, _ = paired(lambda: timed(cli + ["--help"]), lambda: 0.0, args.runs)
         rows.append(("torchfmap --help", th, "", float("nan"), float("nan")))
     finally:

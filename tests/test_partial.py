@@ -349,6 +349,24 @@ def test_extra_maps_compete_and_are_named(body_match):
                         faces_full=X.faces, k_init=20, k_final=60, candidates=None, extra_maps={"short": cut.kept[:-1]})
 
 
+def test_a_given_score_replaces_the_distortion(body_match):
+    X, Y, cut, _, (dx, dy) = body_match
+    bx, by = X.basis(80), Y.basis(80)
+    junk = np.random.default_rng(0).integers(0, X.n_verts, Y.n_verts)
+    seen = []
+
+    def prefer_far(p2p):  # a score that ranks the junk map first: the selection must follow it
+        seen.append(p2p.dtype)
+        return -float(np.linalg.norm(X.verts[p2p] - X.verts[cut.kept], axis=1).mean())
+
+    res = P.match_partial(by, bx, dy, dx, verts_part=Y.verts, faces_part=Y.faces, verts_full=X.verts,
+                          faces_full=X.faces, k_init=20, k_final=60, candidates=None, geodesic_iters=0,
+                          extra_maps={"truth": cut.kept, "junk": junk}, score=prefer_far)
+    assert [c["name"] for c in res.candidates if c["kept"]] == ["junk"]
+    assert all(c["distortion"] is None and c["orientation"] is None for c in res.candidates)
+    assert len(seen) == 3 and all(d == np.int64 for d in seen)
+
+
 def test_holed_part_gets_the_filled_candidate():
     import torchfmap as tfm
     from torchfmap.data.synthetic import articulated_body
@@ -361,6 +379,24 @@ def test_holed_part_gets_the_filled_candidate():
     assert (res.method == "partial-filled") == (min(res.scores, key=res.scores.get) == "filled")
     err = np.linalg.norm(s.verts[res.p2p_s2t] - s.verts[part.kept], axis=1) / np.sqrt(s.area())
     assert np.median(err) < 0.03, np.median(err)
+
+
+def test_filled_score_ranks_the_true_map_of_a_holed_part_first():
+    """A holed part's candidates are scored as whole-shape maps of the part with its holes filled."""
+    from torchfmap.data.partial import boundary_loops, fill_holes
+    from torchfmap.data.synthetic import articulated_body
+    from torchfmap.matching import _filled_score
+    from torchfmap.prepared import PreparedShape
+
+    s = articulated_body(resolution=2)
+    part = holes(s, 4, 0.15, seed=3)
+    X = PreparedShape(s, cache=False)
+    filled = PreparedShape(fill_holes(part.shape), cache=False)
+    score = _filled_score(filled, X, [lp[0] for lp in boundary_loops(part.shape.faces)])
+    truth = np.asarray(part.kept, dtype=np.int64)
+    shuffled = truth.copy()
+    shuffled[: truth.size // 3] = np.random.default_rng(1).permutation(truth[: truth.size // 3])
+    assert score(truth) < 0.7 * score(shuffled)  # measured 0.34 against 0.62
 
 
 def test_boundary_loops_refuses_a_pinched_boundary():

@@ -134,9 +134,10 @@ def test_point_clouds_get_the_trilateration(faust_dir: Path):
 
 def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path):
     """082 -> 090 as face-less point clouds: 30 steps of test-time adaptation, stopped and chosen
-    without ground truth. Before point clouds got geodesic trilateration, adaptation took this pair
-    from 13.9 to 2.1; trilateration alone now gives 2.40, and the adapted map (kept, then left
-    without trilateration) 2.13 (measured): adaptation must not undo the repair."""
+    without ground truth. Trilateration alone gives 2.68 (measured, exact); the adapted map, which
+    now goes through trilateration before it competes, 2.33. When only the network map was
+    trilaterated, the adapted one, kept untouched, could land at 17.7 (a fresh cache): adaptation
+    must not undo the repair."""
     e_plain, _ = _point_cloud_error(faust_dir)
     e_adapted, adapted = _point_cloud_error(faust_dir, finetune_steps=30)
     if adapted.scores:  # adaptation gave a candidate: the kept one is the lower score

@@ -167,6 +167,10 @@ def test_landmarks_are_checked_and_kept(make_bumpy_sphere):
     np.testing.assert_array_equal(res.p2p_s2t[wrong[:, 0]], wrong[:, 1])
     good = tfm.match(a, b, landmarks=lm, **SMALL)
     assert np.mean(good.p2p_s2t == inv) > 0.95
+    # Landmarks settle the swaps that several solve sizes are there to escape: one size, unless asked.
+    assert tfm.match(a, b, landmarks=lm, k_final=30).scores == {}
+    assert set(tfm.match(a, b, landmarks=lm, k_init=(8, 10), k_final=30).scores) == {"k8", "k10"}
+    assert set(tfm.match(a, b, k_final=30).scores) == {"k20", "k30"}
     with pytest.raises(ValueError, match="target vertex 9999 is out of range"):
         landmark_vertices([[0, 9999]], a, b)
     with pytest.raises(ValueError, match="source vertex 5 is repeated"):

@@ -8,6 +8,10 @@ from typing import Any
 #: each refined by ZoomOut to 100, the one closer to an isometry kept).
 CLASSICAL_DEFAULTS = dict(descriptors="wks", n_descr=100, descr_step=5, k_init=(20, 30), w_desc=1.0, w_lap=1e-2,
                           w_dcomm=1e-1, w_orient=1.0, mask="resolvent", basis="laplacian")
+#: With landmarks the classical path solves one size: the landmarks settle the left–right and
+#: front–back swaps that the second size is there to escape, and on the 13 flipped FAUST_r pairs of
+#: ``benchmarks/landmarks.py`` both sizes gave a mean of 2.20 (055 → 057: 4.06) against 2.08 for this one.
+LANDMARK_K_INIT = 20
 #: Bases the classical path can solve and refine in (:mod:`torchfmap.bases`; the Hamiltonian and the
 #: localized harmonics need a region on each shape, so they are reached from Python only).
 MATCH_BASES = ("laplacian", "cmh", "cmm")

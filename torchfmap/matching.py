@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from .defaults import (CLASSICAL_DEFAULTS, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS, PARTIAL_K_FINAL,
-                       PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, check_partial_options, classical_basis_size,
-                       init_sizes, resolve_options)
+from .defaults import (CLASSICAL_DEFAULTS, LANDMARK_K_INIT, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS,
+                       PARTIAL_K_FINAL, PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, REFINE_DEFAULTS,
+                       check_partial_options, classical_basis_size, init_sizes, resolve_options)
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input, turn_input
 from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
@@ -134,7 +134,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
 
     landmarks: ``[L, 2]`` integer pairs ``(i, j)``: source vertex ``i`` corresponds to target
         vertex ``j`` (0-based, vertices as given). On the classical path they add landmark wave
-        kernels to the descriptors and pointwise constraints to the solve; on both paths ZoomOut
+        kernels to the descriptors and pointwise constraints to the solve, which then has one size
+        (``k_init`` default :data:`~torchfmap.defaults.LANDMARK_K_INIT`); on both paths ZoomOut
         keeps them (``p2p_s2t[i] = j``). Out-of-range or repeated vertices raise ``ValueError``.
 
     partial: the source is a part of the target (a cut, a scan with holes): the partial functional
@@ -168,6 +169,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     if partial:
         check_partial_options(given, landmarks is not None)
         given["k_init"] = None  # the partial solve reads it below, not as a classical option
+    if landmarks is not None and model is None and given["k_init"] is None:
+        given["k_init"] = LANDMARK_K_INIT
     o = resolve_options(model is not None, given)
     tick = StageTimer(verbose)
     if partial:
@@ -237,24 +240,25 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
                       for s, ref in ((Y, X), (X, None)))
         dy, dx = fy, fx
     tick("features")
-    extra = {}
+    extra, score = {}, None
     try:
-        holed = Y.faces is not None and len(boundary_loops(Y.faces)) > 1
+        loops = boundary_loops(Y.faces) if Y.faces is not None else []
     except ValueError:  # a boundary that pinches at a vertex: no fan closes it, so no filled candidate
-        holed = False
-    if zoom and holed:
+        loops = []
+    if zoom and len(loops) > 1:
         # A part with holes is nearly a whole shape once they are filled: the whole-shape matcher
         # competes with the partial solves, classical and, with a model, learned too (so that a
         # model adds candidates to the classical ones and takes none away).
         filled = PreparedShape(fill_holes(Shape(Y.verts, Y.faces)), cache=False)
         for name, m in [("filled", None)] + ([("filled-model", net)] if net is not None else []):
             extra[name] = X.to_core[match(filled, X, model=m, cache=False).p2p_s2t[:Y.n_verts]]
+        score = _filled_score(filled, X, [lp[0] for lp in loops])
         tick("filled")
     with torch_threads(1):
         res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
                             verts_full=X.verts, faces_full=X.faces, k_init=k_init, k_final=k_final,
                             step=int(o["step"]), refine=zoom, wks_candidates=net is not None,
-                            geodesic_iters=PARTIAL_GEODESIC_ITERS if zoom else 0, extra_maps=extra)
+                            geodesic_iters=PARTIAL_GEODESIC_ITERS if zoom else 0, extra_maps=extra, score=score)
     tick("partial")
     # Several candidates compete (WKS solves, a model's, the filled part's): say which one won.
     cands = res.candidates
@@ -267,6 +271,23 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
         out.scores = {label.get(c["name"], c["name"]): c["score"] for c in cands}
     out.membership = res.membership.detach().cpu().numpy()
     return out
+
+
+def _filled_score(filled: PreparedShape, X: PreparedShape, on_loops: list[int]):
+    """A holed part's candidates scored as whole-shape maps: ``p2p [n_part] ↦ ‖CᵀC − I‖`` of the
+    map of the part with its holes filled (each fan's centre following vertex ``on_loops[i]`` of
+    its loop) in the classical pipeline's final bases. Metric distortion on the holed part, whose
+    geodesics detour round the holes, ranked a wrong map first on FAUST_r (082 → 083 holes:
+    43.4 kept against 11.8)."""
+    k = min(REFINE_DEFAULTS["classical"]["k_final"], filled.n_verts - 1, X.n_verts - 1)
+    bx, bf = X.basis(k), filled.basis(k)
+    centres = np.asarray(on_loops, dtype=np.int64)
+
+    def score(p2p: np.ndarray) -> float:
+        p2p = torch.as_tensor(np.concatenate([p2p, p2p[centres]]))
+        return float(orthogonality_error(p2p, bx.evecs, bf.evecs, bf.mass))
+
+    return score
 
 
 def _classical_sizes(o: dict[str, Any]) -> tuple[tuple[int, ...], int]:
@@ -457,21 +478,20 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
         refined = [(c, adjoint_fmap_to_pointmap(c, phi_x, phi_y)) for c in candidates]
         p2ps = [p for _, p in refined]
+    if zoom is not None and (X.faces is None or Y.faces is None):
+        # On a point cloud the mesh-trained features misplace whole regions (the point-cloud
+        # Laplacian is not the one they were trained on); geodesic trilateration moves them back
+        # and ZoomOut smooths what it leaves coarse (FAUST_r point clouds: benchmarks/RESULTS.md).
+        # Every candidate gets it before the selection, so that an adapted map competes with the
+        # repaired network map rather than with the network map alone.
+        k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
+        refined = [_trilaterated(p, X, Y, bx, by, k0, zoom, int(o["step"]), samples, held) for p in p2ps]
+        p2ps = [p for _, p in refined]
+        tick("geodesic")
     best, scores = (0, []) if len(refined) == 1 else select_pointmap(p2ps, phi_x, phi_y, mass_y)
     C, p2p = refined[best]
     tick("refine" if zoom is not None else "pointmap")
     with_adapted = adapted is not None and adapted.improved
-    if zoom is not None and (X.faces is None or Y.faces is None) and not (with_adapted and best == 1):
-        # On a point cloud the mesh-trained features misplace whole regions (the point-cloud
-        # Laplacian is not the one they were trained on); geodesic trilateration moves them back
-        # and ZoomOut smooths what it leaves coarse (FAUST_r point clouds: benchmarks/RESULTS.md).
-        # A kept adapted map is left as it is: trilateration on it measured worse (5.68 against 4.99).
-        p2p = torch.as_tensor(geodesic_refine(p2p.cpu().numpy(), Y.verts, Y.faces, X.verts, X.faces), device=device)
-        k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
-        C0 = pointmap_to_fmap(p2p, bx.evecs[:, :k0], by.evecs[:, :k0], by.mass)
-        C, p2p = zoomout(C0, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
-                         landmarks=held, return_p2p=True)
-        tick("geodesic")
     result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "adapted" if with_adapted and best == 1 else "model",
                          tick.timings)
     if with_adapted:
@@ -486,6 +506,16 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
             result.p2p_s2t, result.fmap_t2s, result.method = p2p_c.cpu().numpy(), C_c.detach().cpu(), "classical"
         tick("classical")
     return result
+
+
+def _trilaterated(p2p: torch.Tensor, X: PreparedShape, Y: PreparedShape, bx, by, k0: int, k_final: int, step: int,
+                  samples, held) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(C, p2p)``: the point map ``Y → X`` after :func:`~torchfmap.fmap.distances.geodesic_refine`
+    and ZoomOut from ``k0`` to ``k_final`` in the bases ``bx``, ``by``."""
+    p2p = torch.as_tensor(geodesic_refine(p2p.cpu().numpy(), Y.verts, Y.faces, X.verts, X.faces), device=p2p.device)
+    C0 = pointmap_to_fmap(p2p, bx.evecs[:, :k0], by.evecs[:, :k0], by.mass)
+    return zoomout(C0, bx.evecs, by.evecs, by.mass, k_final=k_final, step=step, samples=samples, landmarks=held,
+                   return_p2p=True)
 
 
 def _best_maps(net, x, y, feature_pairs, k: int, keep: int) -> list[torch.Tensor]:

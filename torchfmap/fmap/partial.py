@@ -54,6 +54,7 @@ features are any per-vertex functions (spectral descriptors or a network's featu
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -681,7 +682,8 @@ AUTO_CANDIDATES: tuple[tuple[int | None, int | None], ...] = ((None, None), (30,
 def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: torch.Tensor, *,
                   candidates: str | tuple | list | None = "auto", n_score_samples: int = 30,
                   w_orientation_score: float = 0.1, wks_candidates: bool = False,
-                  extra_maps: dict[str, np.ndarray | torch.Tensor] | None = None, **kwargs) -> PartialResult:
+                  extra_maps: dict[str, np.ndarray | torch.Tensor] | None = None,
+                  score: Callable[[np.ndarray], float] | None = None, **kwargs) -> PartialResult:
     """Match a part Y to a full shape X: for each part vertex, its full vertex.
 
     Runs the solve + partial ZoomOut of :func:`_match_partial_one` (all its keyword arguments
@@ -711,6 +713,10 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         extra_maps: ``{name: p2p_yx [n_y]}``, point maps found elsewhere (for example the part with
             its holes filled, matched as a whole shape), geodesically refined and scored with the
             solves (``p2p_init`` of :func:`_match_partial_one`).
+        score: a candidate's score (lower is better) from its point map ``[n_y]`` (int64 numpy),
+            used instead of :func:`candidate_score` (``distortion`` and ``orientation`` are then
+            ``None`` in the report); the matcher passes the whole-shape ``‖CᵀC − I‖`` of the part
+            with its holes filled.
 
     Returns:
         :class:`PartialResult` of the selected candidate; its ``candidates`` lists every candidate's
@@ -760,7 +766,7 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
     kwargs.setdefault("solvers", solvers)
     if len(runs) == 1 and not extra:
         return _match_partial_one(basis_part, basis_full, desc_part, desc_full, k_init=runs[0][0], **kwargs)
-    prepared = _prepared_meshes(*meshes)
+    prepared = _prepared_meshes(*meshes) if score is None else None
     best, best_score, report = None, math.inf, []
     jobs = [("features" if f is None else f"wks{f}/k{k}", k, f, None) for k, f in runs]
     jobs += [(name, k_given, None, m) for name, m in extra.items()]
@@ -769,12 +775,16 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
         dy, dx = (desc_part, desc_full) if first is None else partial_wks(basis_part, basis_full, first=first)
         res = _match_partial_one(basis_part, basis_full, dy, dx, k_init=k_init, p2p_init=p2p_init, rezoom=False,
                                  **kwargs)
-        score, dist, orient = candidate_score(res.p2p_part2full, *meshes, n_samples=n_score_samples,
-                                              w_orientation=w_orientation_score, solvers=solvers, prepared=prepared)
-        report.append({"name": name, "k_init": k_init, "first": first, "score": score, "distortion": dist,
+        if score is None:
+            value, dist, orient = candidate_score(res.p2p_part2full, *meshes, n_samples=n_score_samples,
+                                                  w_orientation=w_orientation_score, solvers=solvers,
+                                                  prepared=prepared)
+        else:
+            value, dist, orient = float(score(_np(res.p2p_part2full, np.int64))), None, None
+        report.append({"name": name, "k_init": k_init, "first": first, "score": value, "distortion": dist,
                        "orientation": orient, "seconds": time.perf_counter() - t})
-        if best is None or score < best_score:
-            best, best_score, kept = res, score, len(report) - 1
+        if best is None or value < best_score:
+            best, best_score, kept = res, value, len(report) - 1
     for i, r in enumerate(report):
         r["kept"] = i == kept
     best.candidates = report
