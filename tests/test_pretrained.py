@@ -149,8 +149,9 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
 def test_pretrained_partial_from_the_command_line(faust_dir: Path, tmp_path: Path, capsys):
     """``torchfmap match PART FULL --partial --model pretrained_partial``: 081 holed by the partial
     benchmark (3-6 holes, 21 % of the area removed) onto 082: measured 2.17 (×100, exact, 300
-    points), kept from the model's match of the part with its holes filled; the classical partial
-    path gives 41.65 there, as the classical pipeline does on the whole 081 -> 082 (41.48)."""
+    points), kept from the model's match of the part with its holes filled (the classical partial
+    path gives 2.36 there through its own filled candidate; with a single solve size it gave 41.65,
+    as the single-size classical pipeline does on the whole 081 -> 082)."""
     from torchfmap.cli import main
     from torchfmap.data.partial import part_ground_truth, random_part
 

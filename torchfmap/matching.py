@@ -36,7 +36,7 @@ from .defaults import (CLASSICAL_DEFAULTS, LANDMARK_K_INIT, MODEL_DEFAULTS, PART
 from .descriptors import landmark_wks
 from .features import axis_index, network_side, rotate_input, turn_input
 from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
-from .fmap.distances import geodesic_refine
+from .fmap.distances import geodesic_refine, heat_solver
 from .fmap.quality import orthogonality_error, select_pointmap
 from .fmap.refine import icp_refine, zoomout
 from .fmap.solve import solve_fmap
@@ -73,7 +73,8 @@ class MatchResult:
         scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (the classical
             solve sizes keyed ``"k<size>"``; with
             ``partial=True``: each candidate's metric distortion + orientation score,
-            :func:`~torchfmap.fmap.partial.candidate_score`, keyed ``"wks"``/``"model"``,
+            :func:`~torchfmap.fmap.partial.candidate_score`, or for a part with holes the
+            ``‖CᵀC − I‖`` of its map of the part with the holes filled, keyed ``"wks"``/``"model"``,
             ``"wks<energy>/k<k_init>"``, ``"filled"``, ``"filled-model"``); the lowest is kept.
         membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
             the source covers (``fmap_t2s`` is then ``[k_source, k_target]``, rectangular).
@@ -360,7 +361,7 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
     maps = [_classical_one(X, Y, bx, by, (dx, dy), k_init, o, tick, lm, marks, samples) for k_init in k_inits]
     if len(maps) == 1:
         return maps[0][0], maps[0][1], {}
-    best, scores = select_pointmap([p for _, p in maps], bx.evecs[:, :k_basis], by.evecs[:, :k_basis], by.mass)
+    best, scores = select_pointmap([p for _, p in maps], bx.evecs, by.evecs, by.mass)
     tick("select")
     return maps[best][0], maps[best][1], {f"k{k}": v for k, v in zip(k_inits, scores)}
 
@@ -485,7 +486,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         # Every candidate gets it before the selection, so that an adapted map competes with the
         # repaired network map rather than with the network map alone.
         k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
-        refined = [_trilaterated(p, X, Y, bx, by, k0, zoom, int(o["step"]), samples, held) for p in p2ps]
+        solvers = (heat_solver(Y.verts, Y.faces), heat_solver(X.verts, X.faces))  # shared by the candidates
+        refined = [_trilaterated(p, X, Y, bx, by, k0, zoom, int(o["step"]), samples, held, solvers) for p in p2ps]
         p2ps = [p for _, p in refined]
         tick("geodesic")
     best, scores = (0, []) if len(refined) == 1 else select_pointmap(p2ps, phi_x, phi_y, mass_y)
@@ -509,10 +511,12 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
 
 
 def _trilaterated(p2p: torch.Tensor, X: PreparedShape, Y: PreparedShape, bx, by, k0: int, k_final: int, step: int,
-                  samples, held) -> tuple[torch.Tensor, torch.Tensor]:
+                  samples, held, solvers: tuple) -> tuple[torch.Tensor, torch.Tensor]:
     """``(C, p2p)``: the point map ``Y → X`` after :func:`~torchfmap.fmap.distances.geodesic_refine`
-    and ZoomOut from ``k0`` to ``k_final`` in the bases ``bx``, ``by``."""
-    p2p = torch.as_tensor(geodesic_refine(p2p.cpu().numpy(), Y.verts, Y.faces, X.verts, X.faces), device=p2p.device)
+    (with the heat ``solvers`` of Y and X) and ZoomOut from ``k0`` to ``k_final`` in the bases
+    ``bx``, ``by``."""
+    p2p = torch.as_tensor(geodesic_refine(p2p.cpu().numpy(), Y.verts, Y.faces, X.verts, X.faces, solvers=solvers),
+                          device=p2p.device)
     C0 = pointmap_to_fmap(p2p, bx.evecs[:, :k0], by.evecs[:, :k0], by.mass)
     return zoomout(C0, bx.evecs, by.evecs, by.mass, k_final=k_final, step=step, samples=samples, landmarks=held,
                    return_p2p=True)
