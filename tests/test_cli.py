@@ -387,6 +387,17 @@ def test_error_k_init_too_large_for_memory(pair_files, tmp_path, capsys):
     assert_user_error(rc, capsys, "--k-init 600", "GiB")
 
 
+def test_k_init_takes_sizes(pair_files, tmp_path, capsys):
+    src, tgt, _ = pair_files
+    out = tmp_path / "m.txt"
+    for bad, words in (("20,x", "sizes such as"), ("20,20", "twice"), ("0", "at least 1")):
+        assert main(["match", str(src), str(tgt), "-o", str(out), "--k-init", bad]) == 2
+        err = capsys.readouterr().err
+        assert "argument --k-init" in err and words in err and "Traceback" not in err
+    rc = main(["match", str(src), str(tgt), "-o", str(out), "--partial", "--k-init", "20,30"])
+    assert_user_error(rc, capsys, "one --k-init", "not 2 (20, 30)")
+
+
 def test_rotations_flag_needs_a_model(tmp_path, capsys):
     from torchfmap.cli import main
 

@@ -180,7 +180,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         tick("prepare")
         sizes = (PARTIAL_K_INIT,) if k_init is None else init_sizes(k_init)
         if len(sizes) > 1:
-            raise ValueError(f"partial matching solves one map: give one k_init, not {len(sizes)} ({k_init})")
+            raise ValueError(f"partial matching solves one map: give one k_init, not {len(sizes)} "
+                             f"({', '.join(map(str, sizes))})")
         res = _partial(X, Y, None if model is None else load_model(model), o, tick, sizes[0])
         res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]
         res.membership = res.membership[X.to_core]
