@@ -58,9 +58,8 @@ def init_sizes(k_init: Any) -> tuple[int, ...]:
     """The classical solve's sizes as a tuple: ``k_init`` is one size (an int) or several (a
     sequence, or a string such as ``"20,30"``); each must be at least 1."""
     if isinstance(k_init, str):
-        parts = [p for p in k_init.replace(",", " ").split() if p]
         try:
-            k_init = [int(p) for p in parts]
+            k_init = [int(p) for p in k_init.replace(",", " ").split()]
         except ValueError:
             raise ValueError(f"k_init must be sizes such as 20 or 20,30, got {k_init!r}") from None
     sizes = tuple(int(k) for k in (k_init if isinstance(k_init, (list, tuple)) else [k_init]))

@@ -356,10 +356,13 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
     tick("bases")
     spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), k_basis)
     dx, dy = X.descriptors(*spec), Y.descriptors(*spec)
-    marks = None if lm is None else (_landmark_descriptors(X, lm[1], k_basis), _landmark_descriptors(Y, lm[0], k_basis))
+    marks = None
+    if lm is not None:  # (wave kernels on X, on Y, held vertices on X, on Y): every solve size shares them
+        marks = (_landmark_descriptors(X, lm[1], k_basis), _landmark_descriptors(Y, lm[0], k_basis),
+                 torch.as_tensor(lm[1]), torch.as_tensor(lm[0]))
     tick("descriptors")
     samples = _sample_sets(X, Y, o["zoomout_samples"]) if o["refine"] == "zoomout" else None
-    maps = [_classical_one(X, Y, bx, by, (dx, dy), k_init, o, tick, lm, marks, samples) for k_init in k_inits]
+    maps = [_classical_one(X, Y, bx, by, spec, (dx, dy), k_init, o, tick, marks, samples) for k_init in k_inits]
     if len(maps) == 1:
         return maps[0][0], maps[0][1], {}
     best, scores = select_pointmap([p for _, p in maps], bx.evecs, by.evecs, by.mass)
@@ -367,12 +370,12 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
     return maps[best][0], maps[best][1], {f"k{k}": v for k, v in zip(k_inits, scores)}
 
 
-def _classical_one(X: PreparedShape, Y: PreparedShape, bx, by, descr: tuple[torch.Tensor, torch.Tensor], k_init: int,
-                   o: dict[str, Any], tick: StageTimer, lm, marks, samples):
-    """``(C, p2p)``: one solve of size ``k_init`` of the descriptors ``descr`` (on X, on Y) and the
-    landmark wave kernels ``marks``, then its refinement in the bases ``bx``, ``by``."""
+def _classical_one(X: PreparedShape, Y: PreparedShape, bx, by, spec: tuple, descr: tuple[torch.Tensor, torch.Tensor],
+                   k_init: int, o: dict[str, Any], tick: StageTimer, marks, samples):
+    """``(C, p2p)``: one solve of size ``k_init`` of the descriptors ``descr`` (on X, on Y; ``spec``
+    the arguments they were computed with) and the landmarks ``marks`` (their wave kernels on X and
+    Y and their vertices on X and Y, or ``None``), then its refinement in the bases ``bx``, ``by``."""
     bx0, by0 = bx.truncate(k_init), by.truncate(k_init)
-    spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), bx.evecs.shape[1])
     dx, dy = descr
     dcomm = orient = None
     with_orient = o["w_orient"] > 0 and X.faces is not None and Y.faces is not None  # point clouds: no orientation
@@ -389,10 +392,10 @@ def _classical_one(X: PreparedShape, Y: PreparedShape, bx, by, descr: tuple[torc
         if with_orient:
             orient = tuple(orientation_operators(s.verts, s.faces, d, b.evecs) for s, d, b in ((X, dx, bx0), (Y, dy, by0)))
     points = held = None
-    if lm is not None:
-        dx, dy = torch.cat([dx, marks[0]], 1), torch.cat([dy, marks[1]], 1)
-        points = (bx0.evecs[torch.as_tensor(lm[1])], by0.evecs[torch.as_tensor(lm[0])])
-        held = (torch.as_tensor(lm[1]), torch.as_tensor(lm[0]))
+    if marks is not None:
+        lx, ly, hx, hy = marks
+        dx, dy = torch.cat([dx, lx], 1), torch.cat([dy, ly], 1)
+        points, held = (bx0.evecs[hx], by0.evecs[hy]), (hx, hy)
     ax, ay = bx0.project(dx), by0.project(dy)
     C = solve_fmap(ax, ay, bx0.evals, by0.evals, w_desc=o["w_desc"], w_lap=o["w_lap"], mask=o["mask"],
                    w_dcomm=o["w_dcomm"], dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient,
