@@ -468,13 +468,22 @@ def _basis_size(args: argparse.Namespace) -> int:
     return classical_basis_size(resolve_options(False, _match_kwargs(args)))
 
 
+def _zoomout_samples(args: argparse.Namespace) -> int | None:
+    """The farthest-point samples the match's ZoomOut will draw on each shape (``None``: none)."""
+    if getattr(args, "partial", None):
+        return None
+    opts = resolve_options(args.model is not None, _match_kwargs(args))
+    return opts["zoomout_samples"] if opts["refine"] == "zoomout" else None
+
+
 def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
-    """``torchfmap.match`` with this command's options, imported while the bases of ``shapes``
-    are solved in forked processes (torch takes about as long to load as two bases to solve)."""
+    """``torchfmap.match`` with this command's options, imported while the bases (and ZoomOut's
+    samples) of ``shapes`` are computed in forked processes (torch takes about as long to load as
+    two bases to solve)."""
     from .prepared import bases_in_background
 
     k = _basis_size(args)
-    with bases_in_background(shapes, k):
+    with bases_in_background(shapes, k, _zoomout_samples(args)):
         from .matching import match
         from .learned import load_model
 

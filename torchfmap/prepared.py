@@ -425,7 +425,7 @@ def ensure_bases(shapes: Sequence[PreparedShape], k: int) -> None:
 
 
 @contextlib.contextmanager
-def bases_in_background(shapes: Sequence[PreparedShape], k: int) -> Iterator[None]:
+def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | None = None) -> Iterator[None]:
     """Solve the ``k``-pair bases the shapes lack in forked children while the block runs.
 
     The command line imports torch (1.0–1.3 s) inside the block, so the solves cost little wall
@@ -433,7 +433,9 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int) -> Iterator[Non
     work keeps a core, the children share the other and take both once the block is done. On
     leaving the block the results are stored (memory and cache); where forking is not possible,
     or a child fails, the bases are solved on leaving as :func:`ensure_bases` does. Shapes with
-    fewer than ``k + 1`` vertices are skipped.
+    fewer than ``k + 1`` vertices are skipped. ``samples``: each child also draws the shape's
+    :meth:`PreparedShape.samples` of that size (ZoomOut's; 25–30 ms a 5k-vertex shape, off the
+    critical path there).
     """
     shapes = [s for s in shapes if 1 <= k < s.n_verts]  # the caller reports sizes that cannot be solved
     todo = list({id(s): s for s in shapes if s.cached_basis(k) is None}.values())[:2]
@@ -443,13 +445,22 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int) -> Iterator[Non
         return
     with contextlib.ExitStack() as stack:
         stack.enter_context(single_threaded_blas())
-        results = [(s, stack.enter_context(forked(_solve, s, k, "lumped", None, 1, niceness=10))) for s in todo]
+        results = [(s, stack.enter_context(forked(_prefetch, s, k, samples, niceness=10))) for s in todo]
         yield
         for s, result in results:
             got = result()
             if isinstance(got, tuple):
-                s.store_basis(got)
+                s.store_basis(got[0])
+                if got[1] is not None:
+                    s._memo.setdefault(("samples", samples), got[1])
     ensure_bases(shapes, k)
+
+
+def _prefetch(shape: PreparedShape, k: int, samples: int | None) -> tuple[Arrays, np.ndarray | None]:
+    """What a child of :func:`bases_in_background` runs: the basis, then the samples if asked
+    (and if the shape has more vertices than that)."""
+    basis = _solve(shape, k, "lumped", None, 1)
+    return basis, shape.samples(samples) if samples is not None and samples < shape.n_verts else None
 
 
 # ------------------------------------------------------------------ functions on unprepared shapes

@@ -18,8 +18,10 @@ def knn(
         query: ``[q, d]``; ref: ``[r, d]``; k: neighbours per query; chunk: queries per block
             (memory ``chunk × r``).
         dtype: precision of the candidate search (default float32, twice as fast as float64);
-            the best ``k + 4`` candidates are then re-ranked in the inputs' precision, so results
-            are exact up to ties. ``None`` searches in the inputs' precision directly.
+            the best ``k + 4`` candidates are then re-ranked in the inputs' precision (with
+            ``k = 1``, only in the rows where a runner-up lies within the search's rounding bound
+            of the best), so results are exact up to ties of more than five. ``None`` searches in
+            the inputs' precision directly.
 
     Returns:
         ``dist`` ``[q, k]`` (Euclidean) and ``idx`` ``[q, k]`` (int64 rows of ``ref``). With ``k=1``
@@ -31,23 +33,43 @@ def knn(
     rerank = dtype is not None and dtype != query.dtype
     n_cand = min(k + 4, ref.shape[0]) if rerank else k
     ref_sq = (search_r * search_r).sum(-1)
+    if rerank and k == 1:
+        # Bound on the search precision's rounding of |r|² − 2 q·r, a sum of d + 1 products, for
+        # any r within reach of the best: |r| ≤ |q| + |q − r_best| (Higham's γ_n).
+        gamma = (query.shape[-1] + 2) * torch.finfo(dtype).eps / 2
+        q_norm = query.norm(dim=-1)
     dists, idxs = [], []
     for s in range(0, query.shape[0], chunk):
-        q = search_q[s : s + chunk]
+        q, exact_q = search_q[s : s + chunk], query[s : s + chunk]
         # |q|² is constant per row, not needed to rank. One fused addmm and min() (faster than
         # argmin here) make this 2.5× faster than the unfused version at 5k × 5k × 100; blocks of
         # 1024 rows keep the block in cache better than 2048.
         d2 = torch.addmm(ref_sq[None, :], q, search_r.T, beta=1.0, alpha=-2.0)
-        if n_cand == 1:
-            idx = d2.min(-1, keepdim=True).indices
+        if rerank and k == 1:
+            # The runner-up by a second min() (half the cost of topk(5) at 5k × 5k × 100): only rows
+            # where it may lie within rounding of the best are re-ranked.
+            best, idx = d2.min(-1, keepdim=True)
+            val = ((exact_q - ref[idx[:, 0]]) ** 2).sum(-1, keepdim=True)
+            reach = q_norm[s : s + chunk, None] + val.sqrt()
+            margin = 2 * gamma * (reach * reach + 2 * q_norm[s : s + chunk, None] * reach)
+            second = d2.scatter_(1, idx, float("inf")).min(-1, keepdim=True).values
+            unsure = ((second - best).double() <= margin).nonzero()[:, 0]
+            if unsure.numel() and n_cand > 1:
+                cand = torch.cat([idx[unsure], torch.topk(d2[unsure], n_cand - 1, dim=-1, largest=False).indices], 1)
+                exact = ((exact_q[unsure, None, :] - ref[cand]) ** 2).sum(-1)
+                closest, order = exact.min(-1, keepdim=True)
+                val[unsure], idx[unsure] = closest, torch.gather(cand, 1, order)
         else:
-            idx = torch.topk(d2, n_cand, dim=-1, largest=False).indices
-        if rerank:
-            exact = ((query[s : s + chunk, None, :] - ref[idx]) ** 2).sum(-1)
-            val, order = torch.topk(exact, k, dim=-1, largest=False)
-            idx = torch.gather(idx, 1, order)
-        else:
-            val = torch.gather(d2, 1, idx) + (q * q).sum(-1, keepdim=True)
+            if n_cand == 1:
+                idx = d2.min(-1, keepdim=True).indices
+            else:
+                idx = torch.topk(d2, n_cand, dim=-1, largest=False).indices
+            if rerank:
+                exact = ((exact_q[:, None, :] - ref[idx]) ** 2).sum(-1)
+                val, order = torch.topk(exact, k, dim=-1, largest=False)
+                idx = torch.gather(idx, 1, order)
+            else:
+                val = torch.gather(d2, 1, idx) + (q * q).sum(-1, keepdim=True)
         dists.append(val.clamp_min(0).sqrt())
         idxs.append(idx)
     dist, idx = torch.cat(dists), torch.cat(idxs)
