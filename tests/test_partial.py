@@ -381,6 +381,26 @@ def test_holed_part_gets_the_filled_candidate():
     assert np.median(err) < 0.03, np.median(err)
 
 
+def test_only_a_part_covering_most_of_the_shape_is_scored_as_filled(monkeypatch):
+    """A holed part covering most of the full shape is scored as a whole-shape map once filled; a
+    smaller part with several loops (a cut through both legs) keeps the metric distortion, and
+    its filled candidate still competes."""
+    import torchfmap as tfm
+    import torchfmap.matching as M
+    from torchfmap.data.synthetic import articulated_body
+
+    calls = []
+    real = M._filled_score
+    monkeypatch.setattr(M, "_filled_score", lambda *a: calls.append(a) or real(*a))
+    s = articulated_body(resolution=2)
+    for fraction, scored_filled in ((0.15, True), (0.35, False)):
+        part = holes(s, 4, fraction, seed=3)
+        calls.clear()
+        res = tfm.match(part.shape, s, partial=True, k_init=20, k_final=60)
+        assert "filled" in res.scores
+        assert bool(calls) == scored_filled, (fraction, 1 - part.removed_fraction)
+
+
 def test_filled_score_ranks_the_true_map_of_a_holed_part_first():
     """A holed part's candidates are scored as whole-shape maps of the part with its holes filled."""
     from torchfmap.data.partial import boundary_loops, fill_holes

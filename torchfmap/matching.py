@@ -52,6 +52,13 @@ __all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICA
 #: pointwise constraints in the solve, one landmark weighing like one descriptor.
 LANDMARK_ENERGIES = 16
 LANDMARK_WEIGHT = 0.3
+#: A part with several boundary loops that covers at least this fraction of the full shape's area
+#: counts as holed: filled, it is nearly the whole shape, and its candidates are scored as
+#: whole-shape maps (:func:`_filled_score`). Smaller parts (plane cuts, which can leave several
+#: loops: both legs, a leg and a hand) keep the metric distortion. On the FAUST_r partial benchmark
+#: holes (10–25 % removed) cover 0.79–0.88 and cuts (25–40 %) 0.60–0.74; a cut with two loops
+#: scored as filled kept a wrong map (092 → 093: 26.9).
+FILLED_SCORE_COVERAGE = 0.75
 
 
 
@@ -73,8 +80,9 @@ class MatchResult:
         scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (the classical
             solve sizes keyed ``"k<size>"``; with
             ``partial=True``: each candidate's metric distortion + orientation score,
-            :func:`~torchfmap.fmap.partial.candidate_score`, or for a part with holes the
-            ``‖CᵀC − I‖`` of its map of the part with the holes filled, keyed ``"wks"``/``"model"``,
+            :func:`~torchfmap.fmap.partial.candidate_score`, or for a part with holes covering at
+            least :data:`FILLED_SCORE_COVERAGE` of the target the ``‖CᵀC − I‖`` of its map of the
+            part with the holes filled, keyed ``"wks"``/``"model"``,
             ``"wks<energy>/k<k_init>"``, ``"filled"``, ``"filled-model"``); the lowest is kept.
         membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
             the source covers (``fmap_t2s`` is then ``[k_source, k_target]``, rectangular).
@@ -145,7 +153,9 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         with it, ZoomOut restricted to the estimated region, then geodesic trilateration and
         ZoomOut again). Several solves compete (WKS energy ranges, the model's features), and a
         source with holes also as a whole shape with its holes filled; the least distorted map is
-        kept (``MatchResult.scores``). The source is prepared at the target's scale, so the files
+        kept (``MatchResult.scores``; for a holed source covering at least
+        :data:`FILLED_SCORE_COVERAGE` of the target, the one closest to an isometry as a map of
+        the filled source). The source is prepared at the target's scale, so the files
         must share units. Features: WKS on the target's energy grid, or the model's. Options:
         k_init (the target side of the solved map, default 30), k_final, step, refine
         (``"zoomout"``/``"none"``: ``"none"`` also skips trilateration and the filled candidate);
@@ -254,7 +264,8 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
         filled = PreparedShape(fill_holes(Shape(Y.verts, Y.faces)), cache=False)
         for name, m in [("filled", None)] + ([("filled-model", net)] if net is not None else []):
             extra[name] = X.to_core[match(filled, X, model=m, cache=False).p2p_s2t[:Y.n_verts]]
-        score = _filled_score(filled, X, [lp[0] for lp in loops])
+        if Y.shape.area() >= FILLED_SCORE_COVERAGE * X.shape.area():
+            score = _filled_score(filled, X, [lp[0] for lp in loops])
         tick("filled")
     with torch_threads(1):
         res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
