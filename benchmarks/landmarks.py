@@ -1,6 +1,7 @@
 """Landmarks on flipped pairs: torchfmap with 5 ground-truth landmarks vs pyFM with the same ones.
 
     python benchmarks/landmarks.py [--scan 60] [--threshold 8] [--extra tr_reg_081:tr_reg_093,...] [--no-pyfm]
+                                   [--model pretrained]
 
 Pairs: the FAUST_r pairs whose classical map (no landmarks) is flipped: the given ``--extra`` pairs
 (default 081→093, 088→095, 089→090, pairs of the 080–099 ordered protocol: none of them is in
@@ -12,7 +13,9 @@ rows of the points ``torchfmap.sampling.geodesic_farthest_points(A.verts, A.face
 chooses (on FAUST: head, feet, hands); ``--euclidean``: ``r = farthest_point_sampling(A.verts[ca], 5)``.
 
 Rows per pair: torchfmap classical without landmarks, with them (``torchfmap.match(...,
-landmarks=[[ca[r], cb[r]]])``), and pyFM with the same landmarks, called as
+landmarks=[[ca[r], cb[r]]])``), with ``--model NAME`` also the learned path with them
+(``torchfmap.match(..., model=NAME, landmarks=...)``: the landmarks held through its ZoomOut), and
+pyFM with the same landmarks, called as
 ``benchmarks/classical.py`` calls it (WKS 100 energies every 5th, K = 20, ZoomOut 20 → 100 by 5),
 with ``FunctionalMapping.preprocess(..., landmarks=L)``: pyFM's ``L`` is ``[p, 2]`` with column 0 on
 its mesh1 and column 1 on its mesh2; mesh1 is the target B and mesh2 the source A (so ``p2p_21``
@@ -71,6 +74,7 @@ def main() -> int:
     ap.add_argument("--euclidean", action="store_true",
                     help="choose the landmarks by Euclidean instead of geodesic farthest-point sampling")
     ap.add_argument("--no-pyfm", action="store_true")
+    ap.add_argument("--model", default=None, help="also match with this model and the same landmarks")
     ap.add_argument("--out", default=None, help="per-pair results (JSON lines, resumed; default "
                     "runs/bench/landmarks_geodesic.jsonl, or landmarks.jsonl with --euclidean)")
     args = ap.parse_args()
@@ -78,6 +82,7 @@ def main() -> int:
     if data is None:
         return 2
     shapes, corr, geos = {}, {}, {}
+    net = None if args.model is None else tfm.load_model(args.model)
 
     def get(name):
         if name not in shapes:
@@ -113,6 +118,8 @@ def main() -> int:
                 p2p = tfm.match(sa, sb).p2p_s2t
             elif method == "torchfmap+lm":
                 p2p = tfm.match(sa, sb, landmarks=landmarks(a, b)).p2p_s2t
+            elif net is not None and method == f"{args.model}+lm":
+                p2p = tfm.match(sa, sb, net, landmarks=landmarks(a, b)).p2p_s2t
             elif method == "pyFM+lm":
                 p2p = run_pyfm(sa, sb, landmarks(a, b))
             else:
@@ -141,7 +148,7 @@ def main() -> int:
     for a, b in listed[: args.scan]:
         if run("torchfmap", a, b)["error"] > args.threshold and (a, b) not in chosen:
             chosen.append((a, b))
-    methods = ["torchfmap", "torchfmap+lm"] + ([] if args.no_pyfm else ["pyFM+lm"])
+    methods = ["torchfmap", "torchfmap+lm"] + ([f"{args.model}+lm"] if net is not None else []) + ([] if args.no_pyfm else ["pyFM+lm"])
     for a, b in chosen:
         for m in methods:
             run(m, a, b)
@@ -158,6 +165,9 @@ def main() -> int:
     print("| **mean** | " + " | ".join(f"**{means[m][0]:.2f}** | {means[m][1]:.1f}" for m in methods) + " |")
     worst = max(done[("torchfmap+lm", a, b)]["error"] for a, b in chosen)
     print(f"\ntarget: every torchfmap+lm pair <= 2.5: {'met' if worst <= 2.5 else 'NOT met'} (worst {worst:.2f})")
+    if net is not None:
+        worst_m = max(done[(f"{args.model}+lm", a, b)]["error"] for a, b in chosen)
+        print(f"with --model {args.model}: every pair <= 2.5: {'met' if worst_m <= 2.5 else 'NOT met'} (worst {worst_m:.2f})")
     if not args.no_pyfm:
         ok = means["torchfmap+lm"][0] <= means["pyFM+lm"][0]
         print(f"target: torchfmap+lm mean <= pyFM+lm mean: {'met' if ok else 'NOT met'} "
