@@ -189,6 +189,22 @@ def test_pointwise_constraints_alone_recover_the_identity(make_bumpy_sphere):
     assert torch.allclose(C, torch.eye(12, dtype=C.dtype), atol=1e-3)
 
 
+def test_model_path_holds_landmarks(tmp_cache):
+    """With a model, the landmarks are held through its ZoomOut (the network's map does not take them)."""
+    from torchfmap.data.synthetic import articulated_body
+    from torchfmap.training import FMapModule
+
+    torch.manual_seed(0)
+    net = FMapModule(k_eig=24, width=16, n_blocks=2, out_channels=32, k=12, n_soft=200).eval()
+    a, b = articulated_body(resolution=1, seed=3), articulated_body(resolution=1, seed=4)
+    lm = np.array([[0, 7], [50, 61], [120, 3]])  # arbitrary: they must be obeyed anyway
+    res = tfm.match(a, b, model=net, k_final=40, landmarks=lm)
+    assert res.method == "model"
+    np.testing.assert_array_equal(res.p2p_s2t[lm[:, 0]], lm[:, 1])
+    free = tfm.match(a, b, model=net, k_final=40)
+    assert not np.array_equal(free.p2p_s2t[lm[:, 0]], lm[:, 1])
+
+
 def test_zoomout_holds_landmarks_with_and_without_samples(make_bumpy_sphere):
     b = PreparedShape(make_bumpy_sphere(3)).basis(20)
     lm_x, lm_y = torch.tensor([3, 50, 400]), torch.tensor([10, 20, 30])
