@@ -52,7 +52,7 @@ def knn(
             val = ((exact_q - ref[idx[:, 0]]) ** 2).sum(-1, keepdim=True)
             reach = q_norm[s : s + chunk, None] + val.sqrt()
             margin = 2 * gamma * (reach * reach + 2 * q_norm[s : s + chunk, None] * reach)
-            second = d2.scatter_(1, idx, float("inf")).min(-1, keepdim=True).values
+            second = d2.scatter_(1, idx, float("inf")).amin(-1, keepdim=True)
             unsure = ((second - best).double() <= margin).nonzero()[:, 0]
             if unsure.numel() and n_cand > 1:
                 cand = torch.cat([idx[unsure], torch.topk(d2[unsure], n_cand - 1, dim=-1, largest=False).indices], 1)
