@@ -42,6 +42,7 @@ __all__ = ["PreparedShape", "prepare", "ensure_bases", "bases_in_background",
 
 _GRAD_VERSION = 1  # bump when the gradient construction changes (invalidates cached operators)
 _K_NEIGHBORS = 30  # gradient stencil of point clouds
+_PREFETCH_PER_CHILD = 2  # shapes each background child solves: about what fits in torch's import
 Arrays = tuple[np.ndarray, np.ndarray, np.ndarray]  # evals [k], evecs [n, k], lumped mass [n]
 
 
@@ -429,38 +430,40 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     """Solve the ``k``-pair bases the shapes lack in forked children while the block runs.
 
     The command line imports torch (1.0–1.3 s) inside the block, so the solves cost little wall
-    time of their own. One child per shape, one BLAS thread each, at a lower priority: the block's
-    work keeps a core, the children share the other and take both once the block is done. On
-    leaving the block the results are stored (memory and cache); where forking is not possible,
-    or a child fails, the bases are solved on leaving as :func:`ensure_bases` does. Shapes with
-    fewer than ``k + 1`` vertices are skipped. ``samples``: each child also draws the shape's
-    :meth:`PreparedShape.samples` of that size (ZoomOut's; 25–30 ms a 5k-vertex shape, off the
-    critical path there).
+    time of their own. Two children, each solving up to two shapes one after the other, one BLAS
+    thread each, at a lower priority: the block's work keeps a core, the children share the other
+    and take both once the block is done. On leaving the block the results are stored
+    (memory and cache); where forking is not possible, or a child fails, the bases are solved on
+    leaving as :func:`ensure_bases` does. Shapes with fewer than ``k + 1`` vertices are skipped.
+    ``samples``: each child also draws its shapes' :meth:`PreparedShape.samples` of that size
+    (ZoomOut's; 25–30 ms a 5k-vertex shape, off the critical path there).
     """
     shapes = [s for s in shapes if 1 <= k < s.n_verts]  # the caller reports sizes that cannot be solved
-    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None}.values())[:2]
+    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None}.values())[:2 * _PREFETCH_PER_CHILD]
     if not todo or not can_fork():
         yield
         ensure_bases(shapes, k)
         return
     with contextlib.ExitStack() as stack:
         stack.enter_context(single_threaded_blas())
-        results = [(s, stack.enter_context(forked(_prefetch, s, k, samples, niceness=10))) for s in todo]
+        groups = [todo[i::2] for i in range(min(2, len(todo)))]
+        results = [(g, stack.enter_context(forked(_prefetch, g, k, samples, niceness=10))) for g in groups]
         yield
-        for s, result in results:
+        for group, result in results:
             got = result()
-            if isinstance(got, tuple):
-                s.store_basis(got[0])
-                if got[1] is not None:
-                    s._memo.setdefault(("samples", samples), got[1])
+            if isinstance(got, list):
+                for s, (basis, drawn) in zip(group, got):
+                    s.store_basis(basis)
+                    if drawn is not None:
+                        s._memo.setdefault(("samples", samples), drawn)
     ensure_bases(shapes, k)
 
 
-def _prefetch(shape: PreparedShape, k: int, samples: int | None) -> tuple[Arrays, np.ndarray | None]:
-    """What a child of :func:`bases_in_background` runs: the basis, then the samples if asked
-    (and if the shape has more vertices than that)."""
-    basis = _solve(shape, k, "lumped", None, 1)
-    return basis, shape.samples(samples) if samples is not None and samples < shape.n_verts else None
+def _prefetch(shapes: Sequence[PreparedShape], k: int, samples: int | None) -> list[tuple[Arrays, np.ndarray | None]]:
+    """What a child of :func:`bases_in_background` runs: each shape's basis, then its samples if
+    asked (and if the shape has more vertices than that)."""
+    return [(_solve(s, k, "lumped", None, 1), s.samples(samples) if samples is not None and samples < s.n_verts else None)
+            for s in shapes]
 
 
 # ------------------------------------------------------------------ functions on unprepared shapes
