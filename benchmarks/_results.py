@@ -1,8 +1,11 @@
-"""Per-pair benchmark results as JSON lines, so an interrupted run resumes where it stopped."""
+"""What the benchmarks share: per-pair results as JSON lines (an interrupted run resumes where it
+stopped), the data folder, and the timing of a call."""
 from __future__ import annotations
 
 import json
+import statistics
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -38,3 +41,14 @@ def existing_data(path: str | Path) -> Path | None:
         print(f"no FAUST_r at {data}", file=sys.stderr)
         return None
     return data
+
+
+def median_time(fn: Callable[[], Any], runs: int) -> float:
+    """Median seconds of ``runs`` calls of ``fn`` after one warm-up call."""
+    fn()
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)

@@ -71,7 +71,6 @@ def paired(a, b, runs: int) -> tuple[float, float]:
     for _ in range(runs):
         ta.append(a())
         tb.append(b())
-    # (not the statistics module: benchmarks/statistics.py shadows it when this folder is on the path)
     return float(np.median(ta)), float(np.median(tb))
 
 

@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from torchfmap.fmap.convert import knn
+from _results import FAUST_R, median_time
 
-ROOT = Path(__file__).resolve().parents[1]
+from torchfmap.fmap.convert import knn
 
 
 def rows(data: Path, n: int, d: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -45,19 +43,9 @@ def rows(data: Path, n: int, d: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.randn(n, d, generator=g, dtype=torch.float64), torch.randn(n, d, generator=g, dtype=torch.float64)
 
 
-def timed(fn, runs: int) -> float:
-    fn()
-    out = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return float(np.median(out))
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "FAUST_r"))
+    ap.add_argument("--data", default=str(FAUST_R))
     ap.add_argument("--runs", type=int, default=5)
     args = ap.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
@@ -65,9 +53,9 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|")
     for n, d in ((1500, 20), (1500, 60), (1500, 100), (5000, 100)):
         q, r = rows(Path(args.data), n, d)
-        t_knn = timed(lambda: knn(q, r), args.runs)
-        t_64 = timed(lambda: knn(q, r, dtype=None), args.runs)
-        t_cd = timed(lambda: torch.cdist(q, r).argmin(1), args.runs)
+        t_knn = median_time(lambda: knn(q, r), args.runs)
+        t_64 = median_time(lambda: knn(q, r, dtype=None), args.runs)
+        t_cd = median_time(lambda: torch.cdist(q, r).argmin(1), args.runs)
         idx = knn(q, r)[1]
         exact = torch.cat([((b[:, None, :] - r[None]) ** 2).sum(-1) for b in q.split(256)])  # no cancellation
         same = bool(torch.equal(exact[torch.arange(q.shape[0]), idx], exact.min(1).values))

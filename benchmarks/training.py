@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
 import torch
+
+from _results import median_time
 
 warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
 warnings.filterwarnings("ignore", category=UserWarning)
@@ -51,16 +51,6 @@ def side(shape, k_eig: int, input_kind: str, n_wks: int):
     from torchfmap.prepared import PreparedShape
 
     return network_side(PreparedShape(shape), input_kind, n_wks, k_eig)
-
-
-def median_time(fn, runs: int) -> float:
-    fn()
-    ts = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def main() -> None:

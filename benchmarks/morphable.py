@@ -1,6 +1,6 @@
 """A morphable model of FAUST_r: shapes brought to a template's vertices, Procrustes, PCA, modes rendered.
 
-    python benchmarks/statistics.py [--data ../shared/data/FAUST_r] [--template tr_reg_000]
+    python benchmarks/morphable.py [--data ../shared/data/FAUST_r] [--template tr_reg_000]
                                     [--collection people|poses|all] [--pose 0] [--person 0]
                                     [--modes 3] [--keep-scale] [--png runs/bench/morphable_people.png]
 
