@@ -596,9 +596,9 @@ def _match_pairs(args: argparse.Namespace) -> int:
     for path in dict.fromkeys(p for pr in pair_list for p in pr):
         prepared[path] = PreparedShape.load(path, cache=not args.no_cache)
     print(f"{len(pair_list)} pairs of {len(prepared)} shapes from {args.pairs} -> {out_dir}/")
-    # The shapes of the first pairs, as many as the background children solve while torch loads;
-    # the others are solved as the batch reaches them, under its progress bar.
-    run = _matcher(args, list(prepared.values())[:4])  # in the order the pairs name them
+    # The first four shapes the pairs name: what the background children solve while torch loads
+    # (the others are solved as the batch reaches them, under its progress bar).
+    run = _matcher(args, list(prepared.values())[:4])
     out_dir.mkdir(parents=True, exist_ok=True)
     methods: dict[str, int] = defaultdict(int)
     with tqdm(pair_list, unit="pair", desc="match", file=sys.stderr, dynamic_ncols=True) as bar:
