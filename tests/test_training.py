@@ -90,6 +90,26 @@ def test_discretizations_add_remeshed_and_point_cloud_training_shapes(tmp_cache)
         smoke_datamodule(discretizations=["voxels"])
 
 
+
+def test_shapes_as_point_clouds_trains_and_validates_on_point_clouds(tmp_cache):
+    """data.shapes_as: every shape, training and validation, is its face-less point cloud; the
+    ground truth still indexes the same vertices, and a validation step measures an error."""
+    dm = smoke_datamodule(shapes_as="pointcloud")
+    dm.prepare_data()
+    dm.setup("fit")
+    assert not any("~" in n for n in dm.train_names)
+    assert all(dm.store[n]["faces"] is None for n in dm.train_names + dm.val_names)
+    m = FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8)
+    loss, _ = m.compute_loss(collate_pair([dm.train_dataset()[0]]))
+    assert torch.isfinite(loss)
+    batch = next(iter(dm.val_dataloader()))
+    err = m._geodesics_of(batch["x"]).lookup(int(batch["x"]["corr"][0]), np.array([0, 1]))
+    assert np.all(np.isfinite(err)) and err.max() > 0
+    with pytest.raises(ValueError, match="only 'pointcloud'"):
+        smoke_datamodule(shapes_as="decimate")
+    with pytest.raises(ValueError, match="does not combine"):
+        smoke_datamodule(shapes_as="pointcloud", discretizations=["decimate"])
+
 def test_partial_training_pairs_parts_with_full_shapes(tmp_cache):
     """data.partial: each training shape also gives a cut and a holed part, kept at its full
     shape's scale, paired as y with the other full shapes; validation pairs are parts of the

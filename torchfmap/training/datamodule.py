@@ -349,6 +349,10 @@ class PairDataModule(L.LightningDataModule):
             in each (as shape ``<name>~<kind>``, paired with every other training shape and
             variant), so that the model does not learn one mesher's triangulation. Validation
             stays on the shapes as given.
+        shapes_as: one kind of :data:`DISCRETIZATIONS`: every shape, training and validation, is
+            given in it instead of as its file (``"pointcloud"``: a model for point clouds, trained
+            and validated on the Laplacian it will read). Only ``"pointcloud"``: it keeps every
+            vertex, so ground truth still holds.
         partial: kinds of :data:`~torchfmap.data.partial.PARTS` (learned partial matching): every
             training shape also gives one random part of each kind listed, a kind listed twice two
             different parts (as shapes ``<name>~<kind>``, ``<name>~<kind>2``, …,
@@ -376,6 +380,7 @@ class PairDataModule(L.LightningDataModule):
         n_wks: int = 128,
         augment: Mapping[str, Any] | None = None,
         discretizations: Sequence[str] = (),
+        shapes_as: str | None = None,
         partial: Sequence[str] = (),
         full_pairs: bool = True,
         num_workers: int = 1,
@@ -394,6 +399,12 @@ class PairDataModule(L.LightningDataModule):
         self.discretizations = list(discretizations or ())
         for kind in self.discretizations:
             _check_discretization(kind)
+        if shapes_as is not None and shapes_as != "pointcloud":
+            # only the point cloud keeps every vertex where it was, so that ground truth still holds
+            raise ValueError(f"data.shapes_as={shapes_as!r}: only 'pointcloud' keeps the vertices that ground truth indexes")
+        if shapes_as is not None and (self.discretizations or partial):
+            raise ValueError("data.shapes_as replaces every shape; it does not combine with discretizations or partial")
+        self.shapes_as = shapes_as
         self.partial = list(partial or ())
         for kind in self.partial:
             check_part_kind(kind)
@@ -452,7 +463,7 @@ class PairDataModule(L.LightningDataModule):
         ds = self._shape_dataset()
         train, val = self._split(ds)
         names = list(dict.fromkeys(train + val))
-        paths = [str(ds.files[n]) for n in names]
+        paths = [str(self._file(ds, n)) for n in names]
         paths += [str(discretization_file(ds.files[n], kind)) for n in train for kind in self.discretizations]
         fulls = {}
         for n in (train + val if self.partial else []):
@@ -460,6 +471,10 @@ class PairDataModule(L.LightningDataModule):
                 fulls[str(part_file(ds.files[n], kind, self._part_seed(n, j))[0])] = str(ds.files[n])
         _prepare_all(paths + list(fulls), self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None,
                      self.progress, fulls)
+
+    def _file(self, ds: ShapeDataset, name: str) -> Path:
+        """The file a shape is read from: as given, or its ``shapes_as`` discretisation."""
+        return ds.files[name] if self.shapes_as is None else discretization_file(ds.files[name], self.shapes_as)
 
     def _part_seed(self, name: str, j: int) -> int:
         return int(hashlib.sha1(f"{name}/{j}/{self.seed}".encode()).hexdigest()[:8], 16)
@@ -472,6 +487,8 @@ class PairDataModule(L.LightningDataModule):
         prepared = {}
         for name in dict.fromkeys(self.train_names + self.val_names):
             item = ds[name]
+            if self.shapes_as is not None:
+                item = {**item, "shape": load_shape(self._file(ds, name))}
             prepared[name] = PreparedShape(item["shape"])
             self.store[name] = self._load(prepared[name], item["corr"])
             for j, kind in enumerate(self.partial):

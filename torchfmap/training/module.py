@@ -107,7 +107,8 @@ class FMapModule(FMapNet, L.LightningModule):
             # The heat method, rows kept: an untrained network's maps send predictions everywhere,
             # which costs whole exact rows (100 s a pair on a 3k-vertex body, 4 s by heat). It
             # reads about 10 % low: final figures come from `torchfmap eval` (exact).
-            geo = GeodesicDistances(Shape(verts, side["faces"].cpu().numpy(), name=name), method="heat", memo=True)
+            faces = None if side["faces"] is None else side["faces"].cpu().numpy()  # None: a point cloud
+            geo = GeodesicDistances(Shape(verts, faces, name=name), method="heat", memo=True)
             self._geodesics[name] = geo
         return geo
 
