@@ -10,7 +10,9 @@ of them); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r 
 model was trained on meshes); ``synthetic``: consecutive pairs of 12 generated bodies
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
 ``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps)`` (ZoomOut to 200 both
-ways); errors are exact geodesic errors on the target ×100. Records are appended to ``--out``
+ways); errors are exact geodesic errors on the target ×100 (for a point cloud, on the mesh its
+points are the vertices of, as published point-cloud tables measure them; ``--pc-heat``: heat
+geodesics on the point cloud itself, which the figures before 2026-12-21 used). Records are appended to ``--out``
 so an interrupted run resumes. ``--png``: the point-cloud pair with the largest error without
 adaptation, drawn on its meshes: the source coloured by its coordinates, the target by those colours
 through the map without and with adaptation.
@@ -39,8 +41,9 @@ from torchfmap.eval import geodesic_error
 from torchfmap.shape import ShapeWarning
 
 
-def cases(sets: list[str], data, every: int, limit: int):
-    """``(set, name, source, target, corr_source, corr_target)`` for every pair to run."""
+def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False):
+    """``(set, name, source, target, corr_source, corr_target, measured_on)`` for every pair to run
+    (``measured_on``: the shape whose geodesics measure the errors)."""
     faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in range(80, 100)])][::every][:limit]
     for kind in [s for s in sets if s in ("faust", "pointcloud")]:
         if data is None:
@@ -48,15 +51,16 @@ def cases(sets: list[str], data, every: int, limit: int):
             continue
         for a, b in faust:
             sa, sb = (tfm.load_shape(data / "off" / f"{n}.off") for n in (a, b))
+            mesh_b = sb
             if kind == "pointcloud":
                 sa, sb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
             ca, cb = (read_vts(data / "corres" / f"{n}.vts", s.n_verts) for n, s in ((a, sa), (b, sb)))
-            yield kind, f"{a}->{b}", sa, sb, ca, cb
+            yield kind, f"{a}->{b}", sa, sb, ca, cb, sb if pc_heat else mesh_b
     if "synthetic" in sets:
         bodies = shape_family(12, seed=3)
         ids = np.arange(bodies[0].n_verts)
         for i in range(0, 12, 2):
-            yield "synthetic", f"{bodies[i].name}->{bodies[i + 1].name}", bodies[i], bodies[i + 1], ids, ids
+            yield "synthetic", f"{bodies[i].name}->{bodies[i + 1].name}", bodies[i], bodies[i + 1], ids, ids, bodies[i + 1]
 
 
 def main() -> int:
@@ -68,6 +72,7 @@ def main() -> int:
     ap.add_argument("--limit", type=int, default=8)
     ap.add_argument("--sets", default="faust,pointcloud,synthetic")
     ap.add_argument("--out", default="runs/bench/adaptation.jsonl")
+    ap.add_argument("--pc-heat", action="store_true", help="measure point-cloud maps by heat geodesics on the point cloud")
     ap.add_argument("--png", default=None, help="draw the worst point-cloud pair before and after adaptation")
     args = ap.parse_args()
     warnings.simplefilter("ignore", ShapeWarning)  # the point clouds' one duplicate point is merged
@@ -76,14 +81,14 @@ def main() -> int:
     done = load_results(args.out, key)
     model = tfm.load_model(args.model)
     with open(args.out, "a") as out:
-        for kind, name, sa, sb, ca, cb in cases(args.sets.split(","), data, args.every, args.limit):
+        for kind, name, sa, sb, ca, cb, on in cases(args.sets.split(","), data, args.every, args.limit, args.pc_heat):
             for steps in (0, args.steps):
                 if (kind, name, steps) in done:
                     continue
                 t0 = time.perf_counter()
                 res = tfm.match(sa, sb, model=model, finetune_steps=steps or None)
                 sec = time.perf_counter() - t0
-                err = 100 * float(geodesic_error(sb, res.p2p_s2t, ca, cb).mean())
+                err = 100 * float(geodesic_error(on, res.p2p_s2t, ca, cb).mean())
                 rec = dict(set=kind, pair=name, steps=steps, error=err, method=res.method, scores=res.scores, s=sec)
                 done[key(rec)] = rec
                 out.write(json.dumps(rec) + "\n")

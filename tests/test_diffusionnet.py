@@ -83,6 +83,31 @@ def test_frames_orthonormal_and_normals_outward():
         assert (np.einsum("ij,ij->i", n, s.verts) > 0.99).all()
 
 
+def test_point_cloud_normals_point_out_of_the_solid_where_the_centroid_lies_outside_it():
+    """A torus's hole holds its centroid: "away from the centroid" flips the inner half of the
+    normals; orientation from the enclosed solid gets (nearly) all of them."""
+    tm = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=96, minor_sections=32)
+    v = np.asarray(tm.vertices)
+    truth = np.asarray(tm.vertex_normals)
+    n = vertex_normals(v, None)
+    right = np.einsum("ij,ij->i", n, truth) > 0
+    old = np.einsum("ij,ij->i", n, v - v.mean(0)) > 0  # the old rule, for scale
+    assert right.mean() > 0.98
+    assert (np.einsum("ij,ij->i", np.where(old[:, None], n, -n), truth) > 0).mean() < 0.8
+    # an open cloud (a hemisphere) encloses nothing: away from the centroid, as before
+    cap = sphere(3).verts
+    cap = cap[cap[:, 2] > 0.1]
+    assert G._orient_outward(cap, float(np.median(np.linalg.norm(cap[G._knn(cap, 1)[:, 0]] - cap, axis=1)))) is None
+    assert (np.einsum("ij,ij->i", vertex_normals(cap, None), cap) > 0).all()
+
+
+@pytest.mark.skipif(not FAUST, reason="FAUST_r not present")
+def test_point_cloud_normals_agree_with_a_body_mesh():
+    s = load_shape(FAUST[0])
+    agree = np.einsum("ij,ij->i", vertex_normals(s.verts, None), vertex_normals(s.verts, s.faces)) > 0
+    assert agree.mean() > 0.9  # 0.97 on tr_reg_000; away from the centroid, 0.66
+
+
 @pytest.mark.parametrize("point_cloud", [False, True])
 def test_gradient_exact_on_linear_function_over_plane(point_cloud):
     s = plane_mesh()

@@ -47,17 +47,57 @@ def _knn(verts: np.ndarray, k: int) -> np.ndarray:
 
 def _pca_normals(verts: np.ndarray, k: int = 30) -> np.ndarray:
     """``[n, 3]`` unit normals from the smallest principal direction of each kNN neighbourhood,
-    oriented away from the centroid (a heuristic: consistent for clouds star-shaped about their
-    centroid, possibly flipped in places on others)."""
+    oriented by :func:`_orient_outward` (away from the centroid where that finds no inside)."""
     nbr = _knn(verts, k)
     pts = verts[nbr] - verts[nbr].mean(1, keepdims=True)  # [n, k, 3]
     cov = np.einsum("nki,nkj->nij", pts, pts)
     _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     normals = vecs[:, :, 0]
-    outward = verts - verts.mean(0)
-    flip = np.einsum("ij,ij->i", normals, outward) < 0
+    spacing = float(np.median(np.linalg.norm(verts[nbr[:, 0]] - verts, axis=1)))
+    inward = _orient_outward(verts, spacing)
+    if inward is None:
+        inward = verts.mean(0) - verts
+    flip = np.einsum("ij,ij->i", normals, inward) > 0
     normals[flip] *= -1
     return normals
+
+
+_MAX_VOXELS = 8_000_000
+
+
+def _orient_outward(verts: np.ndarray, spacing: float) -> np.ndarray | None:
+    """``[n, 3]`` a direction into the solid at each point of a cloud sampling a closed surface, or
+    ``None`` where the cloud encloses no volume (an open scan).
+
+    The points are thickened into a shell of radius ``r`` on a voxel grid; the outside is the
+    component of the rest that holds the grid's corner, and the gradient of the distance to the
+    outside points inward at every point, limbs and hands included. Orienting normals away from
+    the centroid, as before, flipped 30–33 % of them on FAUST_r's point clouds, this 4–6 %
+    (benchmarks/RESULTS.md): DiffusionNet's gradient features read the normal's sign as the
+    surface's handedness, so flipped regions look mirrored to the network. ``r`` starts at twice
+    the median spacing and grows until the shell closes (an inside of at least a tenth of what is
+    not outside)."""
+    from scipy import ndimage as ndi
+
+    lo, hi = verts.min(0), verts.max(0)
+    pitch = max(spacing / 2, float(np.prod(hi - lo + 8 * spacing) / _MAX_VOXELS) ** (1 / 3), 1e-12)
+    for rel in (2.0, 2.5, 3.0, 4.0):
+        r = max(rel * spacing, 1.5 * pitch)
+        pad = int(np.ceil(r / pitch)) + 2
+        origin = lo - pad * pitch
+        dims = tuple(int(d) for d in np.ceil((hi - origin) / pitch).astype(np.int64) + pad + 1)
+        occupied = np.zeros(dims, bool)
+        occupied[tuple(np.rint((verts - origin) / pitch).astype(np.int64).T)] = True
+        free = ndi.distance_transform_edt(~occupied) * pitch >= r
+        labels, _ = ndi.label(free)
+        outside = labels == labels[0, 0, 0]
+        if (free & ~outside).sum() >= 0.1 * (~outside).sum():
+            break
+    else:
+        return None
+    depth = ndi.distance_transform_edt(~outside)
+    at = ((verts - origin) / pitch).T
+    return np.stack([ndi.map_coordinates(g, at, order=1) for g in np.gradient(depth)], 1)
 
 
 def vertex_normals(verts: np.ndarray, faces: np.ndarray | None, *, k_neighbors: int = 30) -> np.ndarray:
@@ -65,7 +105,8 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray | None, *, k_neighbors: 
 
     Meshes: the area-weighted average of the adjacent face normals (the sum of the unnormalised
     face cross products). Point clouds (``faces is None``): the PCA normal of the ``k_neighbors``
-    nearest neighbours, oriented away from the centroid. Vertices whose mesh normal vanishes fall
+    nearest neighbours, oriented away from the solid the cloud encloses (away from the centroid
+    for an open cloud). Vertices whose mesh normal vanishes fall
     back to the PCA normal.
     """
     verts = np.asarray(verts, dtype=np.float64)

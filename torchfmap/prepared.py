@@ -42,6 +42,7 @@ __all__ = ["PreparedShape", "prepare", "ensure_bases", "bases_in_background",
 
 _GRAD_VERSION = 1  # bump when the gradient construction changes (invalidates cached operators)
 _K_NEIGHBORS = 30  # gradient stencil of point clouds
+_CLOUD_NORMALS_VERSION = 2  # bump when point-cloud normals change (2: oriented away from the enclosed solid)
 _PREFETCH_PER_CHILD = 2  # shapes each background child solves: about what fits in torch's import
 Arrays = tuple[np.ndarray, np.ndarray, np.ndarray]  # evals [k], evecs [n, k], lumped mass [n]
 
@@ -325,7 +326,7 @@ class PreparedShape:
         return entry
 
     def _gradient_entry(self, k_neighbors: int) -> str:
-        return f"{self.key}-gradops-v{_GRAD_VERSION}" + (f"-nn{k_neighbors}" if self.faces is None else "")
+        return f"{self.key}-gradops-v{_GRAD_VERSION}" + (f"-nn{k_neighbors}-o{_CLOUD_NORMALS_VERSION}" if self.faces is None else "")
 
     def _wks_entry(self, n_wks: int, k: int, reference: "PreparedShape | None" = None) -> str:
         return f"{self.key}-wks{n_wks}-k{k}" + ("" if reference is None else f"-ref{reference.key[:16]}")
