@@ -108,19 +108,22 @@ def test_prealign_rescues_a_turned_target(faust_dir: Path):
         match_with_model(sa, turned, "faust_r_xyz", prealign=True, refine="none")
 
 
-def _point_cloud_error(faust_dir: Path, **options) -> tuple[float, object]:
-    """082 -> 090 as face-less point clouds matched with ``options``: (mean error ÷ √area, result)."""
+def _point_cloud_error(faust_dir: Path, model: str = "pretrained", pair: tuple[str, str] = ("tr_reg_082", "tr_reg_090"),
+                       **options) -> tuple[float, object]:
+    """``pair`` as face-less point clouds matched with ``model`` and ``options``: (mean exact error
+    ÷ √area on the meshes the points are the vertices of, result)."""
     import warnings
 
     from torchfmap.shape import ShapeWarning
 
-    a, b = "tr_reg_082", "tr_reg_090"
+    a, b = pair
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     pa, pb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ShapeWarning)  # one duplicate point merged
-        res = match_with_model(pa, pb, "pretrained", **options)
+        warnings.filterwarnings("ignore", message="two point clouds with the mesh-trained model")
+        res = match_with_model(pa, pb, model, **options)
     return evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean(), res
 
 
@@ -140,9 +143,23 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
     must not undo the repair."""
     e_plain, _ = _point_cloud_error(faust_dir)
     e_adapted, adapted = _point_cloud_error(faust_dir, finetune_steps=30)
-    if adapted.scores:  # adaptation gave a candidate: the kept one is the lower score
-        assert (adapted.method == "adapted") == (adapted.scores["adapted"] < adapted.scores["model"])
+    if "adapted" in adapted.scores:  # adaptation gave a candidate: the kept one has the lowest score
+        assert (adapted.method == "adapted") == min(adapted.scores, key=adapted.scores.get).startswith("adapted")
     assert e_plain < 0.05 and e_adapted < e_plain + 0.005, (e_plain, e_adapted)
+
+
+@pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
+def test_point_cloud_model_matches_the_pair_the_mesh_model_fails(faust_dir: Path):
+    """094 -> 097 as face-less point clouds: the mesh-trained model's map is 19.1 (measured, exact,
+    on the meshes) with or without trilateration; the model trained on point clouds 3.25, from its
+    own map after ZoomOut (the untrilaterated candidate scores better). Two point clouds with the
+    mesh-trained model are pointed to it."""
+    err, res = _point_cloud_error(faust_dir, "pretrained_pointcloud", ("tr_reg_094", "tr_reg_097"))
+    assert err < 0.05, err
+    assert set(res.scores) == {"model", "model+geodesic"} and min(res.scores, key=res.scores.get) == "model"
+    pa = tfm.Shape(tfm.load_shape(faust_dir / "off" / "tr_reg_094.off").verts[::5], None)
+    with pytest.warns(UserWarning, match="'pretrained_pointcloud' was trained on point clouds"):
+        match_with_model(pa, pa, "pretrained", refine="none")
 
 
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_partial.ckpt").exists(), reason="no shipped partial model in this build")

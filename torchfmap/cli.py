@@ -259,7 +259,8 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--model", default=None, metavar="NAME_OR_PATH",
                    help="use a learned model instead of the classical pipeline: 'pretrained' (shipped, WKS input), "
                         "'faust_r_xyz' (shipped, xyz input), 'pretrained_partial' (shipped, fine-tuned on parts, "
-                        "for --partial) or a checkpoint from train.py")
+                        "for --partial), 'pretrained_pointcloud' (shipped, trained on point clouds, for two face-less "
+                        "point clouds) or a checkpoint from train.py")
     g.add_argument("--finetune-steps", type=int, metavar="N",
                    help="test-time adaptation: at most N fine-tuning steps of the unsupervised loss on this pair, "
                         "keeping the weights whose maps are closest to area-preserving bijections and stopping after 5 "

@@ -22,9 +22,10 @@ PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 #: Shipped models. "pretrained" is the recommended one (WKS input); "faust_r_xyz" is the earlier
 #: xyz-input model, kept because it is not rotation invariant (what the orientation search is for);
 #: "pretrained_partial" is "pretrained" fine-tuned on parts (configs/faust_r_partial.yaml), for
-#: ``match(..., partial=True)``.
+#: ``match(..., partial=True)``; "pretrained_pointcloud" is the WKS recipe trained from scratch on
+#: the face-less point clouds of the FAUST_r vertices (configs/faust_r_points.yaml), for point clouds.
 PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt", "faust_r_xyz": "faust_r_xyz.ckpt",
-              "pretrained_partial": "faust_r_partial.ckpt"}
+              "pretrained_partial": "faust_r_partial.ckpt", "pretrained_pointcloud": "faust_r_pointcloud.ckpt"}
 
 
 def load_model(name_or_path: Any, map_location: str | torch.device = "cpu") -> FMapNet:
@@ -32,7 +33,8 @@ def load_model(name_or_path: Any, map_location: str | torch.device = "cpu") -> F
 
     Args:
         name_or_path: a name of :data:`PRETRAINED` (``"pretrained"`` = ``"faust_r"``, WKS input;
-            ``"faust_r_xyz"``, xyz input; ``"pretrained_partial"``, for parts), a checkpoint path written by ``train.py`` (or its
+            ``"faust_r_xyz"``, xyz input; ``"pretrained_partial"``, for parts; ``"pretrained_pointcloud"``,
+            for face-less point clouds), a checkpoint path written by ``train.py`` (or its
             folder, for its ``last.ckpt``), or a module (returned as is).
         map_location: device to load the weights on.
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -78,7 +79,7 @@ class MatchResult:
             filled, matched as a whole shape by the classical pipeline / the model).
         timings: seconds per stage.
         scores: ``‖CᵀC − I‖`` of each candidate, when candidates were compared (the classical
-            solve sizes keyed ``"k<size>"``; with
+            solve sizes keyed ``"k<size>"``; a model's candidates keyed as in :func:`match`; with
             ``partial=True``: each candidate's metric distortion + orientation score,
             :func:`~torchfmap.fmap.partial.candidate_score`, or for a part with holes covering at
             least :data:`FILLED_SCORE_COVERAGE` of the target the ``‖CᵀC − I‖`` of its map of the
@@ -135,6 +136,11 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     inverses for the source, turn the network's xyz input; the two maps that score best, and the
     unturned one, are compared after ZoomOut),
     with_classical (also run the classical pipeline and keep the map closer to an isometry).
+    With a point cloud on either side, each map after ZoomOut also competes after geodesic
+    trilateration and ZoomOut again (what repairs a mesh-trained model's maps there; a model
+    trained on point clouds mostly does better without); the smallest ``‖CᵀC − I‖`` is kept
+    (``MatchResult.scores``: ``"model"``, ``"adapted"``, ``"rotated<i>"``/``"prealigned<i>"``,
+    each also ``"…+geodesic"``).
 
     Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
     100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for a model), step (5 on
@@ -204,12 +210,19 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         C, p2p, scores = _classical(X, Y, o, tick, lm)
         res = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "classical", tick.timings, scores)
     else:
+        if isinstance(model, str) and model in MESH_MODELS and X.faces is None and Y.faces is None:
+            warnings.warn(f"two point clouds with the mesh-trained model {model!r}: 'pretrained_pointcloud' was "
+                          "trained on point clouds and is more accurate on them", UserWarning, stacklevel=2)
         res = _learned(X, Y, load_model(model), o, tick, lm)
     res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]  # every vertex as given (identity for clean shapes)
     if landmarks is not None:
         pairs = np.asarray(landmarks, dtype=np.int64)
         res.p2p_s2t[pairs[:, 0]] = pairs[:, 1]
     return res
+
+
+#: Shipped model names trained on meshes, which :func:`match` points to the point-cloud model for two point clouds.
+MESH_MODELS = ("pretrained", "faust_r")
 
 
 def _at_scale(source: Any, full: PreparedShape, cache: bool) -> PreparedShape:
@@ -471,17 +484,21 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         fx, fy = net.features(x), net.features(y)
         tick("features")
         C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
-        candidates = [C]
+        candidates, names = [C], ["model"]
         if adapted is not None and adapted.improved:
             # The adapted map is one more candidate: the selection below keeps the original map
             # when adaptation made it worse by the same ground-truth-free score.
             candidates.append(adapted.net.fmaps(adapted.net.features(x), adapted.net.features(y), x, y, k=k,
                                                 both=False)[0])
+            names.append("adapted")
+        turned = []
         if rotations > 1:
             axis = axis_index(cfg["up_axis"] if o["up_axis"] is None else o["up_axis"])
-            candidates += _rotation_candidates(net, x, y, fx, fy, k, rotations, axis)
+            turned = _rotation_candidates(net, x, y, fx, fy, k, rotations, axis)
         if prealign:
-            candidates += _prealigned_candidates(net, X, Y, x, y, fx, fy, k)
+            turned = _prealigned_candidates(net, X, Y, x, y, fx, fy, k)
+        candidates += turned
+        names += [f"{'prealigned' if prealign else 'rotated'}{i + 1}" for i in range(len(turned))]
     tick("prealign" if prealign else "rotations" if rotations > 1 else "fmap")
     if zoom is not None:
         bx, by = X.basis(zoom, dtype=dtype, device=device), Y.basis(zoom, dtype=dtype, device=device)
@@ -502,17 +519,18 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         # repaired network map rather than with the network map alone.
         k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
         solvers = (heat_solver(Y.verts, Y.faces), heat_solver(X.verts, X.faces))  # shared by the candidates
-        refined = [_trilaterated(p, X, Y, bx, by, k0, zoom, int(o["step"]), samples, held, solvers) for p in p2ps]
-        p2ps = [p for _, p in refined]
+        repaired = [_trilaterated(p, X, Y, bx, by, k0, zoom, int(o["step"]), samples, held, solvers) for p in p2ps]
+        refined += repaired
+        p2ps += [p for _, p in repaired]
+        names += [f"{n}+geodesic" for n in names]
         tick("geodesic")
     best, scores = (0, []) if len(refined) == 1 else select_pointmap(p2ps, phi_x, phi_y, mass_y)
     C, p2p = refined[best]
     tick("refine" if zoom is not None else "pointmap")
-    with_adapted = adapted is not None and adapted.improved
-    result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "adapted" if with_adapted and best == 1 else "model",
-                         tick.timings)
-    if with_adapted:
-        result.scores = {"model": scores[0], "adapted": scores[1]}
+    result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(),
+                         "adapted" if names[best].startswith("adapted") else "model", tick.timings)
+    if len(names) > 1:
+        result.scores = dict(zip(names, scores))
     if classical is not None:
         C_c, p2p_c, _ = _classical(X, Y, classical, tick, lm)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
