@@ -97,7 +97,7 @@ def test_point_cloud_normals_point_out_of_the_solid_where_the_centroid_lies_outs
     # an open cloud (a hemisphere) encloses nothing: away from the centroid, as before
     cap = sphere(3).verts
     cap = cap[cap[:, 2] > 0.1]
-    assert G._orient_outward(cap, float(np.median(np.linalg.norm(cap[G._knn(cap, 1)[:, 0]] - cap, axis=1)))) is None
+    assert G._inward_directions(cap, float(np.median(np.linalg.norm(cap[G._knn(cap, 1)[:, 0]] - cap, axis=1)))) is None
     assert (np.einsum("ij,ij->i", vertex_normals(cap, None), cap) > 0).all()
 
 

@@ -47,14 +47,14 @@ def _knn(verts: np.ndarray, k: int) -> np.ndarray:
 
 def _pca_normals(verts: np.ndarray, k: int = 30) -> np.ndarray:
     """``[n, 3]`` unit normals from the smallest principal direction of each kNN neighbourhood,
-    oriented by :func:`_orient_outward` (away from the centroid where that finds no inside)."""
+    pointing away from :func:`_inward_directions` (away from the centroid where that finds no inside)."""
     nbr = _knn(verts, k)
     pts = verts[nbr] - verts[nbr].mean(1, keepdims=True)  # [n, k, 3]
     cov = np.einsum("nki,nkj->nij", pts, pts)
     _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     normals = vecs[:, :, 0]
     spacing = float(np.median(np.linalg.norm(verts[nbr[:, 0]] - verts, axis=1)))
-    inward = _orient_outward(verts, spacing)
+    inward = _inward_directions(verts, spacing)
     if inward is None:
         inward = verts.mean(0) - verts
     flip = np.einsum("ij,ij->i", normals, inward) > 0
@@ -65,7 +65,7 @@ def _pca_normals(verts: np.ndarray, k: int = 30) -> np.ndarray:
 _MAX_VOXELS = 8_000_000
 
 
-def _orient_outward(verts: np.ndarray, spacing: float) -> np.ndarray | None:
+def _inward_directions(verts: np.ndarray, spacing: float) -> np.ndarray | None:
     """``[n, 3]`` a direction into the solid at each point of a cloud sampling a closed surface, or
     ``None`` where the cloud encloses no volume (an open scan).
 

@@ -221,7 +221,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     return res
 
 
-#: Shipped model names trained on meshes, which :func:`match` points to the point-cloud model for two point clouds.
+#: Shipped names of mesh-trained models: given two point clouds, :func:`match` warns and names the point-cloud model.
 MESH_MODELS = ("pretrained", "faust_r")
 
 
@@ -515,8 +515,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         # On a point cloud the mesh-trained features misplace whole regions (the point-cloud
         # Laplacian is not the one they were trained on); geodesic trilateration moves them back
         # and ZoomOut smooths what it leaves coarse (FAUST_r point clouds: benchmarks/RESULTS.md).
-        # Every candidate gets it before the selection, so that an adapted map competes with the
-        # repaired network map rather than with the network map alone.
+        # Every candidate competes repaired and as it is: an adapted map must meet the repaired
+        # network map, and a model trained on point clouds loses by the repair (6.08 against 3.03).
         k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
         solvers = (heat_solver(Y.verts, Y.faces), heat_solver(X.verts, X.faces))  # shared by the candidates
         repaired = [_trilaterated(p, X, Y, bx, by, k0, zoom, int(o["step"]), samples, held, solvers) for p in p2ps]
