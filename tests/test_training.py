@@ -17,7 +17,7 @@ import torch
 from torchfmap.features import random_rotation
 from torchfmap.training.datamodule import PairDataModule, collate_pair
 from torchfmap.training.module import FMapModule
-from torchfmap.training.run import apply_overrides, fit, load_config
+from torchfmap.training.run import apply_overrides, build_parser, fit, load_config
 
 warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
 
@@ -40,6 +40,13 @@ def smoke_datamodule(**kw) -> PairDataModule:
     cfg = load_config(SMOKE)["data"]
     cfg.update(kw)
     return PairDataModule(**cfg)
+
+
+def test_repeated_set_options_all_apply():
+    """``--set a=1 --set b=2`` keeps both (a repeated option once replaced the earlier ones silently)."""
+    args = build_parser(SMOKE).parse_args(["--set", "init=pretrained", "--set", "model.lr=3e-4", "trainer.max_steps=5"])
+    cfg = apply_overrides(load_config(SMOKE), args.set)
+    assert cfg["init"] == "pretrained" and cfg["model"]["lr"] == 3e-4 and cfg["trainer"]["max_steps"] == 5
 
 
 # ------------------------------------------------------------------------------------ data module

@@ -237,7 +237,8 @@ def build_parser(default_config: str | os.PathLike | None = None) -> argparse.Ar
     p.add_argument("--resume", default=None, metavar="CKPT|auto", help="resume from a checkpoint; 'auto': OUT/last.ckpt if present")
     p.add_argument("--out", default=None, help="output folder (default: the config's 'out', else runs/NAME)")
     p.add_argument("--seed", type=int, default=None, help="override the seed")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override config entries, e.g. model.k=30 trainer.devices=2")
+    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="override config entries, e.g. model.k=30 trainer.devices=2 (repeatable)")
     return p
 
 
