@@ -45,16 +45,19 @@ def _knn(verts: np.ndarray, k: int) -> np.ndarray:
     return idx[keep].reshape(verts.shape[0], k)
 
 
-def _pca_normals(verts: np.ndarray, k: int = 30) -> np.ndarray:
+def _pca_normals(verts: np.ndarray, k: int = 30, enclosed: bool = True) -> np.ndarray:
     """``[n, 3]`` unit normals from the smallest principal direction of each kNN neighbourhood,
-    pointing away from :func:`_inward_directions` (away from the centroid where that finds no inside)."""
+    pointing away from :func:`_inward_directions` (with ``enclosed=False``, or where that finds no
+    inside, away from the centroid)."""
     nbr = _knn(verts, k)
     pts = verts[nbr] - verts[nbr].mean(1, keepdims=True)  # [n, k, 3]
     cov = np.einsum("nki,nkj->nij", pts, pts)
     _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     normals = vecs[:, :, 0]
-    spacing = float(np.median(np.linalg.norm(verts[nbr[:, 0]] - verts, axis=1)))
-    inward = _inward_directions(verts, spacing)
+    inward = None
+    if enclosed:
+        spacing = float(np.median(np.linalg.norm(verts[nbr[:, 0]] - verts, axis=1)))
+        inward = _inward_directions(verts, spacing)
     if inward is None:
         inward = verts.mean(0) - verts
     flip = np.einsum("ij,ij->i", normals, inward) > 0
@@ -122,7 +125,8 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray | None, *, k_neighbors: 
     scale = np.linalg.norm(fn, axis=1).max() if len(fn) else 1.0
     bad = length <= 1e-12 * scale
     if bad.any():
-        normals[bad] = _pca_normals(verts, k_neighbors)[bad]
+        # A few vertices of a mesh: the centroid rule, not a voxel pass over the whole shape.
+        normals[bad] = _pca_normals(verts, k_neighbors, enclosed=False)[bad]
         length[bad] = 1.0
     return normals / length[:, None]
 

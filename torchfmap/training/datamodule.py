@@ -486,9 +486,10 @@ class PairDataModule(L.LightningDataModule):
         self.train_names, self.val_names = self._split(ds)
         prepared = {}
         for name in dict.fromkeys(self.train_names + self.val_names):
-            item = ds[name]
-            if self.shapes_as is not None:
-                item = {**item, "shape": load_shape(self._file(ds, name))}
+            if self.shapes_as is None:
+                item = ds[name]
+            else:  # its ground truth without reading the mesh it replaces
+                item = {"shape": load_shape(self._file(ds, name)), "corr": ds.corr(name)}
             prepared[name] = PreparedShape(item["shape"])
             self.store[name] = self._load(prepared[name], item["corr"])
             for j, kind in enumerate(self.partial):
