@@ -149,7 +149,7 @@ def main() -> int:
             def pairwise_one(a, b, model=model, shapes=shapes):
                 t = time.perf_counter()
                 r = tfm.match(shapes[a], shapes[b], None if model == "classical" else model)
-                return {"p2p": r.p2p_s2t, "C": r.fmap_t2s.double().numpy(), "sec": time.perf_counter() - t}
+                return {"p2p": r.p2p_s2t, "C": np.asarray(r.fmap_t2s, dtype=np.float64), "sec": time.perf_counter() - t}
 
             pw = {(a, b): stored(out / "maps" / f"{model}_{names[g[a]]}__{names[g[b]]}.npz",
                                  lambda a=a, b=b: pairwise_one(a, b)) for a, b in pairs}

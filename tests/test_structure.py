@@ -3,9 +3,12 @@ training, and a command line that answers --help without torch."""
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 PKG = Path(__file__).resolve().parents[1] / "torchfmap"
 
@@ -78,3 +81,29 @@ def test_help_does_not_import_torch():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert proc.stdout.strip().splitlines()[-1] == "False 0 2 2"  # help, a usage error, an option refused
     assert "--w-lap applies to the classical pipeline" in proc.stderr
+
+
+def test_classical_match_does_not_import_torch(tmp_path):
+    """The classical matcher runs on numpy (``torchfmap.classical``): a fresh process that matches
+    a pair, a list of pairs and saves the functional map never loads torch."""
+    import trimesh
+
+    from torchfmap.shape import Shape, save_shape
+
+    m = trimesh.creation.icosphere(subdivisions=3)
+    v = np.asarray(m.vertices) * np.array([1.0, 0.8, 0.6])
+    for i, bump in enumerate((0.0, 0.1)):
+        save_shape(Shape(v * (1 + bump * v[:, :1] ** 2), np.asarray(m.faces)), tmp_path / f"s{i}.off")
+    (tmp_path / "pairs.txt").write_text(f"{tmp_path / 's0.off'} {tmp_path / 's1.off'}\n")
+    small = "'--k-init', '10', '--k-final', '30'"
+    code = (f"import sys; from torchfmap.cli import main; "
+            f"rc = main(['match', r'{tmp_path / 's0.off'}', r'{tmp_path / 's1.off'}', '-o', r'{tmp_path / 'm.txt'}', "
+            f"'--save-fmap', r'{tmp_path / 'C.npy'}', {small}]); "
+            f"rc2 = main(['match', '--pairs', r'{tmp_path / 'pairs.txt'}', '-o', r'{tmp_path / 'out'}', {small}]); "
+            "print('torch' in sys.modules, rc, rc2)")
+    env = {**os.environ, "TORCHFMAP_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "False 0 0", proc.stdout + proc.stderr
+    assert np.load(tmp_path / "C.npy").shape == (30, 30)
+    assert (tmp_path / "out" / "s0__s1.txt").exists()

@@ -280,7 +280,7 @@ def test_match_with_model_returns_valid_map(tmp_cache):
         assert res.p2p_s2t.shape == (src.n_verts,) and res.p2p_s2t.dtype.kind == "i"
         assert res.p2p_s2t.min() >= 0 and res.p2p_s2t.max() < tgt.n_verts
         k = kw.get("k_final", 12)
-        assert tuple(res.fmap_t2s.shape) == (k, k) and torch.isfinite(res.fmap_t2s).all()
+        assert isinstance(res.fmap_t2s, np.ndarray) and res.fmap_t2s.shape == (k, k) and np.isfinite(res.fmap_t2s).all()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     match_with_model(src, tgt, model, finetune_steps=2, refine="none")
     assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())  # fine-tuning works on a copy

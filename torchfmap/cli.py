@@ -214,7 +214,7 @@ def _write_map(path: str | os.PathLike, p2p: np.ndarray) -> None:
 
 
 def _save_fmap(path: str, C) -> None:
-    _write_atomically(path, lambda fh: np.save(fh, C.detach().cpu().double().numpy()))
+    _write_atomically(path, lambda fh: np.save(fh, np.asarray(C, dtype=np.float64)))
 
 
 # --------------------------------------------------------------------------------------------- parser
@@ -478,17 +478,20 @@ def _zoomout_samples(args: argparse.Namespace) -> int | None:
 
 
 def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
-    """``torchfmap.match`` with this command's options, imported while the bases (and ZoomOut's
-    samples) of ``shapes`` are computed in forked processes (torch takes about as long to load as
-    two bases to solve)."""
+    """``torchfmap.match`` with this command's options, imported (with the model, torch) while the
+    bases (and ZoomOut's samples) of ``shapes`` are computed in forked processes (torch takes about
+    as long to load as two bases to solve). The classical path never imports torch."""
     from .prepared import bases_in_background
 
     k = _basis_size(args)
     with bases_in_background(shapes, k, _zoomout_samples(args)):
         from .matching import match
-        from .learned import load_model
 
-        model = None if args.model is None else load_model(args.model)
+        model = None
+        if args.model is not None:
+            from .learned import load_model
+
+            model = load_model(args.model)
     kwargs = _match_kwargs(args)
 
     def run(source, target, **extra):

@@ -169,7 +169,7 @@ def match_collection(shapes: Sequence[Any], pairs: Sequence[Any] | None = None, 
         for a, b in bar:
             bar.set_postfix_str(f"{names[a]}->{names[b]}", refresh=False)
             r = match(prepared[a], prepared[b], net, cache=cache, **match_options)
-            pw[(names[a], names[b])], pw_f[(names[a], names[b])] = r.p2p_s2t, r.fmap_t2s.double()
+            pw[(names[a], names[b])], pw_f[(names[a], names[b])] = r.p2p_s2t, torch.as_tensor(r.fmap_t2s, dtype=torch.float64)
     t_pair = time.perf_counter() - t1
     if not consistent:
         res = CollectionResult(names, dict(pw), dict(pw_f), pw, pw_f)

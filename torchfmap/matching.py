@@ -26,33 +26,23 @@ import math
 import os
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
+from . import classical as cl
 from .defaults import (CLASSICAL_DEFAULTS, LANDMARK_K_INIT, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS,
                        PARTIAL_K_FINAL, PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, REFINE_DEFAULTS,
                        check_partial_options, classical_basis_size, init_sizes, resolve_options)
-from .descriptors import landmark_wks
-from .features import axis_index, network_side, rotate_input, turn_input
-from .fmap.convert import adjoint_fmap_to_pointmap, pointmap_to_fmap
-from .fmap.distances import geodesic_refine, heat_solver
-from .fmap.quality import orthogonality_error, select_pointmap
-from .fmap.refine import icp_refine, zoomout
-from .fmap.solve import solve_fmap
-from .learned import load_model, zoomout_size
-from .parallel import torch_threads
 from .prepared import PreparedShape, ensure_bases, landmark_vertices, prepare
 from .shape import Shape
 from .timing import StageTimer
 
+if TYPE_CHECKING:
+    import torch
+
 __all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICAL_DEFAULTS", "MODEL_DEFAULTS"]
 
-#: Landmarks: wave-kernel energies per landmark descriptor, and the (relative) weight of the
-#: pointwise constraints in the solve, one landmark weighing like one descriptor.
-LANDMARK_ENERGIES = 16
-LANDMARK_WEIGHT = 0.3
 #: A part with several boundary loops that covers at least this fraction of the full shape's area
 #: counts as holed: filled, it is nearly the whole shape, and its candidates are scored as
 #: whole-shape maps (:func:`_filled_score`). Smaller parts (plane cuts, which can leave several
@@ -69,7 +59,7 @@ class MatchResult:
 
     Attributes:
         p2p_s2t: ``[n_source]`` int64, for each source vertex its target vertex (0-based).
-        fmap_t2s: ``C`` ``[k, k]`` (float, on the CPU): spectral coefficients of a function on the
+        fmap_t2s: ``C`` ``[k, k]`` (a float numpy array): spectral coefficients of a function on the
             target (in the target's unit-area eigenbasis) to those of its pull-back on the source,
             ``a_source = C a_target``; it is ``Φ_s⁺ Π Φ_t`` of the point map after refinement.
         method: ``"classical"`` or ``"model"`` (with ``with_classical``, whichever was kept;
@@ -90,7 +80,7 @@ class MatchResult:
     """
 
     p2p_s2t: np.ndarray
-    fmap_t2s: torch.Tensor
+    fmap_t2s: np.ndarray
     method: str = "classical"
     timings: dict[str, float] = field(default_factory=dict)
     scores: dict[str, float] = field(default_factory=dict)
@@ -198,6 +188,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         if len(sizes) > 1:
             raise ValueError(f"partial matching solves one map: give one k_init, not {len(sizes)} "
                              f"({', '.join(map(str, sizes))})")
+        from .learned import load_model
+
         res = _partial(X, Y, None if model is None else load_model(model), o, tick, sizes[0])
         res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]
         res.membership = res.membership[X.to_core]
@@ -208,11 +200,13 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     lm = None if landmarks is None else landmark_vertices(landmarks, Y, X)
     if model is None:
         C, p2p, scores = _classical(X, Y, o, tick, lm)
-        res = MatchResult(p2p.cpu().numpy(), C.detach().cpu(), "classical", tick.timings, scores)
+        res = MatchResult(p2p, C, "classical", tick.timings, scores)
     else:
         if isinstance(model, str) and model in MESH_MODELS and X.faces is None and Y.faces is None:
             warnings.warn(f"two point clouds with the mesh-trained model {model!r}: 'pretrained_pointcloud' was "
                           "trained on point clouds and is more accurate on them", UserWarning, stacklevel=2)
+        from .learned import load_model
+
         res = _learned(X, Y, load_model(model), o, tick, lm)
     res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]  # every vertex as given (identity for clean shapes)
     if landmarks is not None:
@@ -239,8 +233,12 @@ def _at_scale(source: Any, full: PreparedShape, cache: bool) -> PreparedShape:
 def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o: dict[str, Any], tick: StageTimer,
              k_init: int) -> MatchResult:
     """Part Y → full X by :func:`~torchfmap.fmap.partial.match_partial` (results on the prepared shapes)."""
+    import torch
+
     from .data.partial import boundary_loops, fill_holes
+    from .features import network_side
     from .fmap.partial import match_partial, partial_wks
+    from .parallel import torch_threads
 
     zoom = o["refine"] == "zoomout"
     k_final = (PARTIAL_K_FINAL if o["k_final"] == "auto" else int(o["k_final"])) if zoom else k_init
@@ -292,7 +290,7 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
     label = {"features": "model" if net is not None else "wks"}
     method = {"filled": "partial-filled", "filled-model": "partial-model-filled"}.get(
         kept, "partial-model" if net is not None and kept == "features" else "partial")
-    out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu(), method, tick.timings)
+    out = MatchResult(res.p2p_part2full.cpu().numpy(), res.fmap.detach().cpu().numpy(), method, tick.timings)
     if len(cands) > 1:
         out.scores = {label.get(c["name"], c["name"]): c["score"] for c in cands}
     out.membership = res.membership.detach().cpu().numpy()
@@ -305,13 +303,14 @@ def _filled_score(filled: PreparedShape, X: PreparedShape, on_loops: list[int]):
     its loop) in the classical pipeline's final bases. Metric distortion on the holed part, whose
     geodesics detour round the holes, ranked a wrong map first on FAUST_r (082 → 083 holes:
     43.4 kept against 11.8)."""
+    from .classical import orthogonality_error
+
     k = min(REFINE_DEFAULTS["classical"]["k_final"], filled.n_verts - 1, X.n_verts - 1)
-    bx, bf = X.basis(k), filled.basis(k)
+    (_, phi_x, _), (_, phi_f, mass_f) = X.basis_arrays(k), filled.basis_arrays(k)
     centres = np.asarray(on_loops, dtype=np.int64)
 
     def score(p2p: np.ndarray) -> float:
-        p2p = torch.as_tensor(np.concatenate([p2p, p2p[centres]]))
-        return float(orthogonality_error(p2p, bx.evecs, bf.evecs, bf.mass))
+        return orthogonality_error(np.concatenate([p2p, p2p[centres]]), phi_x, phi_f, mass_f)
 
     return score
 
@@ -349,99 +348,98 @@ def _check_sizes(k: int, what: str, *shapes: PreparedShape) -> None:
 
 def _sample_sets(X: PreparedShape, Y: PreparedShape, n: int | None, device=None):
     """``(idx_x, idx_y)`` farthest-point samples of ``n`` vertices for sampled ZoomOut, or ``None``."""
+    import torch
+
     if n is None or n >= min(X.n_verts, Y.n_verts):
         return None
     return tuple(torch.as_tensor(s.samples(n), device=device) for s in (X, Y))
 
 
-def _landmark_descriptors(s: PreparedShape, idx: np.ndarray, k: int) -> torch.Tensor:
-    """``[n, L·E]`` wave kernels centred at the landmarks ``idx``, each column of unit M-norm."""
-    b = s.basis(k)
-    d = landmark_wks(b.evals, b.evecs, torch.as_tensor(idx), n_energies=LANDMARK_ENERGIES)
-    return d / torch.sqrt((b.mass[:, None] * d**2).sum(0)).clamp_min(torch.finfo(d.dtype).tiny)
+def _classical_bases(X: PreparedShape, Y: PreparedShape, name: str, k: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``[(evals, evecs, mass)]`` of X and Y with ``k`` functions, in the basis ``name``."""
+    if name == "laplacian":
+        return [s.basis_arrays(k) for s in (X, Y)]
+    from .bases import basis as other_basis  # the other bases are built with torch
+
+    return [tuple(t.detach().cpu().double().numpy() for t in (b.evals, b.evecs, b.mass))
+            for b in (other_basis(X, name, k), other_basis(Y, name, k))]
 
 
 def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: StageTimer,
-               lm: tuple[np.ndarray, np.ndarray] | None = None):
-    """``(C [k, k], p2p [n_y], scores)`` of the classical pipeline (float64); ``lm``: landmark
-    vertices ``(on Y, on X)`` of the prepared shapes. One map is solved and refined per size in
-    ``o["k_init"]``; with several, the one whose point map is closest to an isometry (smallest
-    ``‖CᵀC − I‖`` in the final basis) is kept and ``scores`` holds each one's, keyed ``"k<size>"``."""
+               lm: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """``(C [k, k], p2p [n_y], scores)`` of the classical pipeline, in numpy float64 on the kernels of
+    :mod:`torchfmap.classical` (no torch): descriptors, one solve per size in ``o["k_init"]``,
+    refinement, and with several sizes the point map closest to an isometry (smallest
+    ``‖CᵀC − I‖`` in the final basis; ``scores`` keyed ``"k<size>"``). ``lm``: landmark vertices
+    ``(on Y, on X)`` of the prepared shapes. Point clouds get no orientation term."""
     k_inits, k_basis = _classical_sizes(o)
     _check_sizes(k_basis, "k_final" if k_basis > max(k_inits) else "k_init", X, Y)
     ensure_bases([X, Y], k_basis)
-    laplacian = o["basis"] == "laplacian"
-    if laplacian:
-        bx, by = X.basis(k_basis), Y.basis(k_basis)
-    else:  # one basis of the final size, truncated for the solve: ZoomOut grows through nested bases
-        from .bases import basis as other_basis
-
-        bx, by = other_basis(X, o["basis"], k_basis), other_basis(Y, o["basis"], k_basis)
+    (ex, vx, mx), (ey, vy, my) = _classical_bases(X, Y, o["basis"], k_basis)
     tick("bases")
     spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), k_basis)
-    dx, dy = X.descriptors(*spec), Y.descriptors(*spec)
-    marks = None
-    if lm is not None:  # (wave kernels on X, on Y, held vertices on X, on Y): every solve size shares them
-        marks = (_landmark_descriptors(X, lm[1], k_basis), _landmark_descriptors(Y, lm[0], k_basis),
-                 torch.as_tensor(lm[1]), torch.as_tensor(lm[0]))
+    dx, dy = X.descriptor_arrays(*spec), Y.descriptor_arrays(*spec)
+    if lm is not None:  # landmark wave kernels, shared by every solve size
+        ex_l, vx_l, mx_l = X.basis_arrays(k_basis)
+        ey_l, vy_l, my_l = Y.basis_arrays(k_basis)
+        dx = np.concatenate([dx, cl.landmark_wks_arrays(ex_l, vx_l, mx_l, lm[1])], 1)
+        dy = np.concatenate([dy, cl.landmark_wks_arrays(ey_l, vy_l, my_l, lm[0])], 1)
     tick("descriptors")
-    samples = _sample_sets(X, Y, o["zoomout_samples"]) if o["refine"] == "zoomout" else None
-    maps = [_classical_one(X, Y, bx, by, spec, (dx, dy), k_init, o, tick, marks, samples) for k_init in k_inits]
+    samples = None
+    n_samples = o["zoomout_samples"]
+    if o["refine"] == "zoomout" and n_samples is not None and n_samples < min(X.n_verts, Y.n_verts):
+        samples = (X.samples(n_samples), Y.samples(n_samples))
+    with_orient = o["w_orient"] > 0 and X.faces is not None and Y.faces is not None
+    maps = []
+    for k in k_inits:
+        dcomm = orient = None
+        if o["basis"] == "laplacian":  # the prepared shapes keep these operators between matches
+            if o["w_dcomm"] > 0:
+                dcomm = (X.commutativity_arrays(*spec, k), Y.commutativity_arrays(*spec, k))
+            if with_orient:
+                orient = (X.orientation_arrays(*spec, k), Y.orientation_arrays(*spec, k))
+        else:
+            if o["w_dcomm"] > 0:
+                dcomm = (cl.commutativity_operators(dx, vx[:, :k], mx), cl.commutativity_operators(dy, vy[:, :k], my))
+            if with_orient:
+                orient = (cl.orientation_operators(X.verts, X.faces, dx, vx[:, :k]),
+                          cl.orientation_operators(Y.verts, Y.faces, dy, vy[:, :k]))
+        points = None if lm is None else (vx[lm[1], :k], vy[lm[0], :k])
+        ax, ay = vx[:, :k].T @ (mx[:, None] * dx), vy[:, :k].T @ (my[:, None] * dy)
+        C = cl.solve_fmap(ax, ay, ex[:k], ey[:k], w_desc=o["w_desc"], w_lap=o["w_lap"], mask=o["mask"], w_dcomm=o["w_dcomm"],
+                          dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient, w_points=cl.LANDMARK_WEIGHT,
+                          points=points)
+        tick("solve")
+        if o["refine"] == "zoomout":
+            C, p2p = cl.zoomout(C, vx, vy, my, k_basis, int(o["step"]), samples=samples,
+                                landmarks=None if lm is None else (lm[1], lm[0]))
+        else:
+            if o["refine"] == "icp":
+                C = cl.icp_refine(C, vx[:, :k], vy[:, :k], int(o["icp_iters"]))
+            # The adjoint conversion is far more accurate for the non-orthogonal maps of a descriptor
+            # solve (3.5 vs 13 on FAUST_r 000 → 004).
+            p2p = cl.adjoint_pointmap(C, vx[:, :k], vy[:, :k])
+        tick("refine")
+        maps.append((C, p2p))
     if len(maps) == 1:
         return maps[0][0], maps[0][1], {}
-    best, scores = select_pointmap([p for _, p in maps], bx.evecs, by.evecs, by.mass)
+    scores = cl.select(vx, vy, my, [p for _, p in maps])
+    best = int(np.argmin(scores))
     tick("select")
     return maps[best][0], maps[best][1], {f"k{k}": v for k, v in zip(k_inits, scores)}
 
 
-def _classical_one(X: PreparedShape, Y: PreparedShape, bx, by, spec: tuple, descr: tuple[torch.Tensor, torch.Tensor],
-                   k_init: int, o: dict[str, Any], tick: StageTimer, marks, samples):
-    """``(C, p2p)``: one solve of size ``k_init`` of the descriptors ``descr`` (on X, on Y; ``spec``
-    the arguments they were computed with) and the landmarks ``marks`` (their wave kernels on X and
-    Y and their vertices on X and Y, or ``None``), then its refinement in the bases ``bx``, ``by``."""
-    bx0, by0 = bx.truncate(k_init), by.truncate(k_init)
-    dx, dy = descr
-    dcomm = orient = None
-    with_orient = o["w_orient"] > 0 and X.faces is not None and Y.faces is not None  # point clouds: no orientation
-    if o["basis"] == "laplacian":  # the prepared shapes keep these operators between matches
-        if o["w_dcomm"] > 0:
-            dcomm = (X.commutativity_operators(*spec, k_init), Y.commutativity_operators(*spec, k_init))
-        if with_orient:
-            orient = (X.orientation_operators(*spec, k_init), Y.orientation_operators(*spec, k_init))
-    else:
-        from .fmap.solve import descriptor_commutativity_operators, orientation_operators
-
-        if o["w_dcomm"] > 0:
-            dcomm = tuple(descriptor_commutativity_operators(d, b.evecs, b.mass) for d, b in ((dx, bx0), (dy, by0)))
-        if with_orient:
-            orient = tuple(orientation_operators(s.verts, s.faces, d, b.evecs) for s, d, b in ((X, dx, bx0), (Y, dy, by0)))
-    points = held = None
-    if marks is not None:
-        lx, ly, hx, hy = marks
-        dx, dy = torch.cat([dx, lx], 1), torch.cat([dy, ly], 1)
-        points, held = (bx0.evecs[hx], by0.evecs[hy]), (hx, hy)
-    ax, ay = bx0.project(dx), by0.project(dy)
-    C = solve_fmap(ax, ay, bx0.evals, by0.evals, w_desc=o["w_desc"], w_lap=o["w_lap"], mask=o["mask"],
-                   w_dcomm=o["w_dcomm"], dcomm_ops=dcomm, w_orient=o["w_orient"], orient_ops=orient,
-                   w_points=LANDMARK_WEIGHT, points=points)
-    tick("solve")
-    if o["refine"] == "zoomout":
-        k_basis = bx.evecs.shape[1]
-        C, p2p = zoomout(C, bx.evecs, by.evecs, by.mass, k_basis, int(o["step"]), samples=samples,
-                         landmarks=held, return_p2p=True)
-    elif o["refine"] == "icp":
-        C = icp_refine(C, bx0.evecs, by0.evecs, int(o["icp_iters"]))
-        p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
-    else:
-        # The adjoint conversion is far more accurate for the non-orthogonal maps of a descriptor
-        # solve (3.5 vs 13 on FAUST_r 000→004).
-        p2p = adjoint_fmap_to_pointmap(C, bx0.evecs, by0.evecs)
-    tick("refine")
-    return C, p2p
-
-
 def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: StageTimer,
              lm: tuple[np.ndarray, np.ndarray] | None = None) -> MatchResult:
+    import torch
+
+    from .features import axis_index, network_side
+    from .fmap.convert import adjoint_fmap_to_pointmap
+    from .fmap.distances import heat_solver
+    from .fmap.quality import select_pointmap
+    from .fmap.refine import zoomout
+    from .learned import zoomout_size
+
     cfg = net.config
     k, k_eig = int(cfg["k"] if o["k"] is None else o["k"]), int(cfg["k_eig"])
     if not 1 <= k <= k_eig:
@@ -527,7 +525,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     best, scores = (0, []) if len(refined) == 1 else select_pointmap(p2ps, phi_x, phi_y, mass_y)
     C, p2p = refined[best]
     tick("refine" if zoom is not None else "pointmap")
-    result = MatchResult(p2p.cpu().numpy(), C.detach().cpu(),
+    result = MatchResult(p2p.cpu().numpy(), C.detach().cpu().numpy(),
                          "adapted" if names[best].startswith("adapted") else "model", tick.timings)
     if len(names) > 1:
         result.scores = dict(zip(names, scores))
@@ -535,10 +533,10 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         C_c, p2p_c, _ = _classical(X, Y, classical, tick, lm)
         k_s = min(100, X.n_verts - 1, Y.n_verts - 1)
         bx, by = X.basis(k_s), Y.basis(k_s)
-        best, vals = select_pointmap([torch.as_tensor(result.p2p_s2t), p2p_c.cpu()], bx.evecs, by.evecs, by.mass)
+        best, vals = select_pointmap([torch.as_tensor(p) for p in (result.p2p_s2t, p2p_c)], bx.evecs, by.evecs, by.mass)
         result.scores = {"model": vals[0], "classical": vals[1]}
         if best == 1:
-            result.p2p_s2t, result.fmap_t2s, result.method = p2p_c.cpu().numpy(), C_c.detach().cpu(), "classical"
+            result.p2p_s2t, result.fmap_t2s, result.method = p2p_c, C_c, "classical"
         tick("classical")
     return result
 
@@ -548,6 +546,12 @@ def _trilaterated(p2p: torch.Tensor, X: PreparedShape, Y: PreparedShape, bx, by,
     """``(C, p2p)``: the point map ``Y → X`` after :func:`~torchfmap.fmap.distances.geodesic_refine`
     (with the heat ``solvers`` of Y and X) and ZoomOut from ``k0`` to ``k_final`` in the bases
     ``bx``, ``by``."""
+    import torch
+
+    from .fmap.convert import pointmap_to_fmap
+    from .fmap.distances import geodesic_refine
+    from .fmap.refine import zoomout
+
     p2p = torch.as_tensor(geodesic_refine(p2p.cpu().numpy(), Y.verts, Y.faces, X.verts, X.faces, solvers=solvers),
                           device=p2p.device)
     C0 = pointmap_to_fmap(p2p, bx.evecs[:, :k0], by.evecs[:, :k0], by.mass)
@@ -558,6 +562,9 @@ def _trilaterated(p2p: torch.Tensor, X: PreparedShape, Y: PreparedShape, bx, by,
 def _best_maps(net, x, y, feature_pairs, k: int, keep: int) -> list[torch.Tensor]:
     """The ``keep`` maps ``C`` ``[k, k]`` with the smallest ``||C^T C - I||`` of their point maps among
     those of the ``(features of x, features of y)`` pairs, best first."""
+    from .fmap.convert import adjoint_fmap_to_pointmap
+    from .fmap.quality import orthogonality_error
+
     phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
     maps = [net.fmaps(cx, cy, x, y, k=k, both=False)[0] for cx, cy in feature_pairs]
     scores = [orthogonality_error(adjoint_fmap_to_pointmap(C, phi_x, phi_y), phi_x, phi_y, mass_y) for C in maps]
@@ -566,6 +573,8 @@ def _best_maps(net, x, y, feature_pairs, k: int, keep: int) -> list[torch.Tensor
 
 def _rotation_candidates(net, x, y, fx, fy, k: int, rotations: int, axis: int, keep: int = 2) -> list[torch.Tensor]:
     """The ``keep`` best-scoring maps with one shape rotated (the unrotated ``C`` is the caller's)."""
+    from .features import rotate_input
+
     angles = [2 * math.pi * i / rotations for i in range(1, rotations)]
     pairs = [(net.features(rotate_input(x, a, axis)), fy) for a in angles]
     pairs += [(fx, net.features(rotate_input(y, a, axis))) for a in angles]
@@ -580,6 +589,7 @@ def _prealigned_candidates(net, X: PreparedShape, Y: PreparedShape, x, y, fx, fy
     shapes in it. Between different poses the best fit by RMS can be upside down; a few local fits
     hold the right one, and the map tells it."""
     from .align import prealign_rotations
+    from .features import turn_input
 
     pairs = []
     for R in prealign_rotations(Y, X, n=n_fits):

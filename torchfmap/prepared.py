@@ -234,15 +234,21 @@ class PreparedShape:
         return SpectralBasis(torch.as_tensor(evals, **to), torch.as_tensor(evecs, **to), torch.as_tensor(lumped, **to))
 
     # ---------------------------------------------------------------------------- descriptors
-    def descriptors(self, kind: str = "wks", n_descr: int = 100, step: int = 5, k: int = 100) -> "torch.Tensor":
+    def descriptor_arrays(self, kind: str = "wks", n_descr: int = 100, step: int = 5, k: int = 100) -> np.ndarray:
         """Spectral descriptors ``[n, ⌈n_descr/step⌉]`` float64 from the first ``k`` eigenpairs,
-        each column of unit M-norm (see :func:`torchfmap.descriptors.spectral_descriptors`)."""
+        each column of unit M-norm (:func:`torchfmap.classical.spectral_descriptor_arrays`)."""
         memo_key = ("descriptors", kind, n_descr, step, k)
         if memo_key not in self._memo:
-            from .descriptors import spectral_descriptors
+            from .classical import spectral_descriptor_arrays
 
-            self._memo[memo_key] = spectral_descriptors(self.basis(k), kind, n_descr, step)
+            self._memo[memo_key] = spectral_descriptor_arrays(*self.basis_arrays(k), kind, n_descr, step)
         return self._memo[memo_key]
+
+    def descriptors(self, kind: str = "wks", n_descr: int = 100, step: int = 5, k: int = 100) -> "torch.Tensor":
+        """:meth:`descriptor_arrays` as a float64 tensor (sharing its memory)."""
+        import torch
+
+        return torch.as_tensor(self.descriptor_arrays(kind, n_descr, step, k))
 
     def wks_input(self, n_wks: int, k: int, reference: "PreparedShape | None" = None) -> "torch.Tensor":
         """``[n, n_wks]`` float64 WKS of all energies (the network input of WKS models), cached on disk.
@@ -271,31 +277,42 @@ class PreparedShape:
             self._memo[memo_key] = w
         return self._memo[memo_key]
 
-    def orientation_operators(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> "torch.Tensor":
-        """``[d, k, k]`` orientation operators (Ren et al. 2018) of the descriptors of
-        :meth:`descriptors` ``(kind, n_descr, step, k_descr)`` in the first ``k`` basis functions."""
+    def orientation_arrays(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> np.ndarray:
+        """``[d, k, k]`` float64 orientation operators (Ren et al. 2018) of the descriptors of
+        :meth:`descriptor_arrays` ``(kind, n_descr, step, k_descr)`` in the first ``k`` basis functions."""
         memo_key = ("orientation", kind, n_descr, step, k_descr, k)
         if memo_key not in self._memo:
-            from .fmap.solve import orientation_operators
+            from .classical import orientation_operators
 
             if self.faces is None:
                 raise ValueError(f"{self.label}: a point cloud has no orientation operators (no faces)")
             self._memo[memo_key] = orientation_operators(
-                self.verts, self.faces, self.descriptors(kind, n_descr, step, k_descr), self.basis(k).evecs)
+                self.verts, self.faces, self.descriptor_arrays(kind, n_descr, step, k_descr), self.basis_arrays(k)[1])
+        return self._memo[memo_key]
+
+    def orientation_operators(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> "torch.Tensor":
+        """:meth:`orientation_arrays` as a float64 tensor."""
+        import torch
+
+        return torch.as_tensor(self.orientation_arrays(kind, n_descr, step, k_descr, k))
+
+    def commutativity_arrays(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> np.ndarray:
+        """``[d, k, k]`` float64 multiplication operators ``Φᵀ M diag(f) Φ`` of the descriptors of
+        :meth:`descriptor_arrays` ``(kind, n_descr, step, k_descr)`` in the first ``k`` basis
+        functions (descriptor commutativity)."""
+        memo_key = ("commutativity", kind, n_descr, step, k_descr, k)
+        if memo_key not in self._memo:
+            from .classical import commutativity_operators
+
+            _, evecs, mass = self.basis_arrays(k)
+            self._memo[memo_key] = commutativity_operators(self.descriptor_arrays(kind, n_descr, step, k_descr), evecs, mass)
         return self._memo[memo_key]
 
     def commutativity_operators(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> "torch.Tensor":
-        """``[d, k, k]`` multiplication operators of the descriptors of :meth:`descriptors`
-        ``(kind, n_descr, step, k_descr)`` in the first ``k`` basis functions (descriptor
-        commutativity, :func:`torchfmap.fmap.descriptor_commutativity_operators`)."""
-        memo_key = ("commutativity", kind, n_descr, step, k_descr, k)
-        if memo_key not in self._memo:
-            from .fmap.solve import descriptor_commutativity_operators
+        """:meth:`commutativity_arrays` as a float64 tensor."""
+        import torch
 
-            b = self.basis(k)
-            self._memo[memo_key] = descriptor_commutativity_operators(
-                self.descriptors(kind, n_descr, step, k_descr), b.evecs, b.mass)
-        return self._memo[memo_key]
+        return torch.as_tensor(self.commutativity_arrays(kind, n_descr, step, k_descr, k))
 
     def samples(self, n: int) -> np.ndarray:
         """``[n]`` vertex indices of a farthest-point sampling from vertex 0 (ZoomOut's

@@ -16,7 +16,6 @@ where these terms are used: the refinement then goes to higher ``k``).
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 
 __all__ = ["laplacian_mask", "solve_rowwise", "solve_fmap", "descriptor_commutativity_operators", "orientation_operators"]
@@ -324,44 +323,18 @@ def orientation_operators(
     verts: np.ndarray, faces: np.ndarray, descr: torch.Tensor, evecs: torch.Tensor, reverse: bool = False,
     weights: np.ndarray | torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Orientation operators ``[d, k, k]`` (Ren et al. 2018): ``g ↦ ⟨n × ∇f, ∇g⟩`` in the basis.
+    """Orientation operators ``[d, k, k]`` (Ren et al. 2018): ``g ↦ ⟨n × ∇f, ∇g⟩`` in the basis
+    ``evecs`` ``[n, k]``, one per descriptor ``f`` of ``descr`` ``[n, d]``, in ``evecs``' dtype and device.
 
     For a descriptor ``f`` the operator rotates its gradient by 90° in the tangent plane, which
     flips sign under orientation reversal; commuting with it keeps a map orientation-preserving.
     ``reverse=True`` flips the normals (for matching to a mirrored shape). ``weights`` ``[n]``:
     ``Φᵀ M diag(w) ⟨n × ∇f, ∇Φ⟩`` instead, each face weighted by the mean of its corners' weights
     (a partial shape measures the term away from its cut, where descriptors are unreliable).
+    Computed on the CPU in float64 by :func:`torchfmap.classical.orientation_operators`.
     """
-    v = np.asarray(verts, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    n, m = v.shape[0], f.shape[0]
-    e1, e2 = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
-    nrm = np.cross(e1, e2)
-    dblarea = np.linalg.norm(nrm, axis=1)
-    normal = nrm / dblarea[:, None]
-    if reverse:
-        normal = -normal
-    # Per-face gradient of the linear interpolant: ∇g = Σ_c g_c (n × e_c) / (2A), e_c the edge opposite corner c.
-    rows = np.repeat(np.arange(m), 3)
-    rotated = np.stack([np.cross(normal, v[f[:, (c + 2) % 3]] - v[f[:, (c + 1) % 3]]) / dblarea[:, None] for c in range(3)], 1)
-    G = [sp.csr_matrix((rotated[:, :, axis].ravel(), (rows, f.ravel())), shape=(m, n)) for axis in range(3)]
-    face_area = 0.5 * dblarea
-    if weights is not None:
-        w = weights.detach().cpu().numpy() if isinstance(weights, torch.Tensor) else np.asarray(weights)
-        face_area = face_area * w.astype(np.float64)[f].mean(1)
-    # Face-to-vertex averaging with barycentric weights (the adjoint of the lumped mass split).
-    F2V = sp.csr_matrix((np.repeat(face_area / 3.0, 3), (f.ravel(), rows)), shape=(n, m))
-    phi = evecs.detach().cpu().numpy().astype(np.float64)
-    grad_phi = [Gi @ phi for Gi in G]  # each [m, k]
-    descr_np = descr.detach().cpu().numpy().astype(np.float64)
-    grad_f = np.stack([Gi @ descr_np for Gi in G], -1)  # [m, d, 3]
-    rot = np.cross(normal[:, None, :], grad_f)  # n × ∇f per face and descriptor
-    # Φᵀ F2V X = Ψᵀ X with Ψ = F2Vᵀ Φ (F2V carries the vertex areas, so this is Φᵀ M ⟨n×∇f, ∇Φ⟩):
-    # op_j = Ψᵀ Σ_a diag(rot_aj) ∇_a Φ, one descriptor at a time so that the [m, k] temporaries
-    # stay in cache (40 ms a 5k-vertex shape, against 51 ms with one product over a [m, d·k] array).
-    psi_t = np.ascontiguousarray((F2V.T @ phi).T)  # [k, m]
-    k, d = phi.shape[1], rot.shape[1]
-    ops = np.empty((d, k, k))
-    for j in range(d):
-        ops[j] = psi_t @ (rot[:, j, 0, None] * grad_phi[0] + rot[:, j, 1, None] * grad_phi[1] + rot[:, j, 2, None] * grad_phi[2])
+    from ..classical import orientation_operators as on_arrays
+
+    w = weights.detach().cpu().numpy() if isinstance(weights, torch.Tensor) else weights
+    ops = on_arrays(verts, faces, descr.detach().cpu().numpy(), evecs.detach().cpu().numpy(), reverse=reverse, weights=w)
     return torch.as_tensor(ops, dtype=evecs.dtype, device=evecs.device)
