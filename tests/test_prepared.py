@@ -82,15 +82,20 @@ def test_options_of_the_other_path_are_refused(make_bumpy_sphere):
 
 
 def test_background_children_solve_several_shapes_and_draw_zoomouts_samples(tmp_cache, make_bumpy_sphere):
+    from torchfmap.gradients import gradient_arrays
     from torchfmap.parallel import can_fork
     from torchfmap.sampling import farthest_point_sampling
 
     if not can_fork():
         pytest.skip("no forked children here (one CPU, or one BLAS thread asked for)")
     shapes = [PreparedShape(make_bumpy_sphere(3, seed=i)) for i in range(3)]  # two children, one solves two
-    with prepared.bases_in_background(shapes, 20, samples=60):
+    with prepared.bases_in_background(shapes, 20, samples=60, gradients=True):
         pass
     for s in shapes:
         assert s.cached_basis(20) is not None
         kept = s._memo[("samples", 60)]  # stored from the child, not drawn here
         np.testing.assert_array_equal(kept, farthest_point_sampling(s.verts, 60))
+        grads = s._memo[("gradients", None)]  # the DiffusionNet operators, from the child too, and cached
+        for name, want in gradient_arrays(s.verts, s.faces).items():
+            np.testing.assert_array_equal(grads[name], want)
+        assert s.in_cache(20, gradients=True)

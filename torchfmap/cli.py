@@ -484,7 +484,7 @@ def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
     from .prepared import bases_in_background
 
     k = _basis_size(args)
-    with bases_in_background(shapes, k, _zoomout_samples(args)):
+    with bases_in_background(shapes, k, _zoomout_samples(args), gradients=args.model is not None):
         from .matching import match
 
         model = None

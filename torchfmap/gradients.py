@@ -9,16 +9,20 @@ operators ``gradX``, ``gradY`` ``[n, n]`` (units 1/length); the 3D gradient is
 ``gradX f · basisX + gradY f · basisY``.
 
 The operators of a prepared shape are built and cached by
-:meth:`torchfmap.prepared.PreparedShape.diffusion_operators`.
+:meth:`torchfmap.prepared.PreparedShape.diffusion_operators`. Only :func:`to_torch_sparse` imports
+torch, so that the command line's background children build the arrays while torch loads.
 """
 from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 
 __all__ = [
@@ -277,6 +281,8 @@ def gradient_arrays(verts: np.ndarray, faces: np.ndarray | None, *, k_neighbors:
 def to_torch_sparse(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n: int, dtype: torch.dtype,
                     device: torch.device | str | None = None) -> torch.Tensor:
     """A sparse CSR tensor ``[n, n]`` from COO arrays (duplicates summed)."""
+    import torch  # the arrays are built without it, so forked children can compute them while torch loads
+
     m = sp.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()
     m.sort_indices()
     with warnings.catch_warnings():  # "sparse CSR support is in beta"

@@ -331,16 +331,20 @@ class PreparedShape:
         memo_key = ("gradients", k_neighbors if self.faces is None else None)
         if memo_key in self._memo:
             return self._memo[memo_key]
-        entry_name = self._gradient_entry(k_neighbors)
-        entry = load_entry(entry_name, self.cache_dir) if self.cache else None
+        entry = load_entry(self._gradient_entry(k_neighbors), self.cache_dir) if self.cache else None
         if entry is None:
             from .gradients import gradient_arrays
 
-            entry = gradient_arrays(self.verts, self.faces, k_neighbors=k_neighbors)
-            if self.cache:
-                save_entry(entry_name, entry, self.cache_dir)
-        self._memo[memo_key] = entry
-        return entry
+            self.store_gradient_arrays(gradient_arrays(self.verts, self.faces, k_neighbors=k_neighbors), k_neighbors)
+        else:
+            self._memo[memo_key] = entry
+        return self._memo[memo_key]
+
+    def store_gradient_arrays(self, entry: dict[str, np.ndarray], k_neighbors: int = _K_NEIGHBORS) -> None:
+        """Keep gradient arrays computed elsewhere (a background child): in memory, and in the cache."""
+        self._memo[("gradients", k_neighbors if self.faces is None else None)] = entry
+        if self.cache:
+            save_entry(self._gradient_entry(k_neighbors), entry, self.cache_dir)
 
     def _gradient_entry(self, k_neighbors: int) -> str:
         return f"{self.key}-gradops-v{_GRAD_VERSION}" + (f"-nn{k_neighbors}-o{_CLOUD_NORMALS_VERSION}" if self.faces is None else "")
@@ -444,7 +448,8 @@ def ensure_bases(shapes: Sequence[PreparedShape], k: int) -> None:
 
 
 @contextlib.contextmanager
-def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | None = None) -> Iterator[None]:
+def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | None = None,
+                        gradients: bool = False) -> Iterator[None]:
     """Solve the ``k``-pair bases the shapes lack in forked children while the block runs.
 
     The command line imports torch (1.0–1.3 s) inside the block, so the solves cost little wall
@@ -454,7 +459,9 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     (memory and cache); where forking is not possible, or a child fails, the bases are solved on
     leaving as :func:`ensure_bases` does. Shapes with fewer than ``k + 1`` vertices are skipped.
     ``samples``: each child also draws its shapes' :meth:`PreparedShape.samples` of that size
-    (ZoomOut's; 25–30 ms a 5k-vertex shape, off the critical path there).
+    (ZoomOut's; 25–30 ms a 5k-vertex shape, off the critical path there). ``gradients``: each child
+    also builds its shapes' :meth:`PreparedShape.gradient_arrays` (what a DiffusionNet model reads;
+    60 ms a 5k-vertex mesh), unless the cache holds them.
     """
     shapes = [s for s in shapes if 1 <= k < s.n_verts]  # the caller reports sizes that cannot be solved
     todo = list({id(s): s for s in shapes if s.cached_basis(k) is None}.values())[:2 * _PREFETCH_PER_CHILD]
@@ -465,23 +472,35 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     with contextlib.ExitStack() as stack:
         stack.enter_context(single_threaded_blas())
         groups = [todo[i::2] for i in range(min(2, len(todo)))]
-        results = [(g, stack.enter_context(forked(_prefetch, g, k, samples, niceness=10))) for g in groups]
+        results = [(g, stack.enter_context(forked(_prefetch, g, k, samples, gradients, niceness=10))) for g in groups]
         yield
         for group, result in results:
             got = result()
             if isinstance(got, list):
-                for s, (basis, drawn) in zip(group, got):
+                for s, (basis, drawn, grads) in zip(group, got):
                     s.store_basis(basis)
                     if drawn is not None:
                         s._memo.setdefault(("samples", samples), drawn)
+                    if grads is not None:
+                        s.store_gradient_arrays(grads)
     ensure_bases(shapes, k)
 
 
-def _prefetch(shapes: Sequence[PreparedShape], k: int, samples: int | None) -> list[tuple[Arrays, np.ndarray | None]]:
+def _prefetch(shapes: Sequence[PreparedShape], k: int, samples: int | None,
+              gradients: bool) -> list[tuple[Arrays, np.ndarray | None, dict[str, np.ndarray] | None]]:
     """What a child of :func:`bases_in_background` runs: each shape's basis, then its samples if
-    asked (and if the shape has more vertices than that)."""
-    return [(_solve(s, k, "lumped", None, 1), s.samples(samples) if samples is not None and samples < s.n_verts else None)
-            for s in shapes]
+    asked (and if the shape has more vertices than that), then its gradient arrays if asked and not
+    cached (the child's copy of the shape is thrown away, so they are returned, not kept)."""
+    from .gradients import gradient_arrays
+
+    def grads(s: PreparedShape) -> dict[str, np.ndarray] | None:
+        if not gradients or ("gradients", None if s.faces is not None else _K_NEIGHBORS) in s._memo or (
+                s.cache and (cache_dir(s.cache_dir) / f"{s._gradient_entry(_K_NEIGHBORS)}.npz").exists()):
+            return None
+        return gradient_arrays(s.verts, s.faces, k_neighbors=_K_NEIGHBORS)
+
+    return [(_solve(s, k, "lumped", None, 1), s.samples(samples) if samples is not None and samples < s.n_verts else None,
+             grads(s)) for s in shapes]
 
 
 # ------------------------------------------------------------------ functions on unprepared shapes
