@@ -4,8 +4,9 @@ collection), evaluate, transfer data, align, render and view maps, find symmetri
 A thin adapter over the library: it reads arguments and files, calls :func:`torchfmap.match`,
 :func:`torchfmap.eval.evaluate_dataset` and :mod:`torchfmap.prepared`, and writes files. Every
 check on options lives in the library. Nothing here imports torch before a command needs it, so
-``--help`` and argument errors answer at once; ``match`` solves the bases in forked processes
-while torch loads.
+``--help`` and argument errors answer at once, and a classical ``match`` never imports it (the
+classical pipeline runs on :mod:`torchfmap.classical`); ``match`` solves the bases in forked
+processes, with a model while torch loads.
 
 Maps on the command line speak the user's language: a map file has one line per SOURCE vertex,
 line ``i`` holding the 0-based index of the TARGET vertex that source vertex ``i`` maps to.
