@@ -152,14 +152,19 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
 def test_point_cloud_model_matches_the_pair_the_mesh_model_fails(faust_dir: Path):
     """094 -> 097 as face-less point clouds: the mesh-trained model's map is 19.1 (measured, exact,
     on the meshes) with or without trilateration; the model trained on point clouds 3.25, from its
-    own map after ZoomOut (the untrilaterated candidate scores better). Two point clouds with the
-    mesh-trained model are pointed to it."""
+    own map after ZoomOut, which is not trilaterated (its checkpoint says it was trained on point
+    clouds). Two point clouds with the mesh-trained model are pointed to it."""
+    import warnings
+
     err, res = _point_cloud_error(faust_dir, "pretrained_pointcloud", ("tr_reg_094", "tr_reg_097"))
     assert err < 0.05, err
-    assert set(res.scores) == {"model", "model+geodesic"} and min(res.scores, key=res.scores.get) == "model"
+    assert res.method == "model" and res.scores == {}  # one candidate: no trilaterated competitor
     pa = tfm.Shape(tfm.load_shape(faust_dir / "off" / "tr_reg_094.off").verts[::5], None)
     with pytest.warns(UserWarning, match="'pretrained_pointcloud' was trained on point clouds"):
         match_with_model(pa, pa, "pretrained", refine="none")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        match_with_model(pa, pa, "pretrained_pointcloud", refine="none")
 
 
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_partial.ckpt").exists(), reason="no shipped partial model in this build")

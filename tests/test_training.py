@@ -117,6 +117,18 @@ def test_shapes_as_point_clouds_trains_and_validates_on_point_clouds(tmp_cache):
     with pytest.raises(ValueError, match="does not combine"):
         smoke_datamodule(shapes_as="pointcloud", discretizations=["decimate"])
 
+def test_checkpoints_say_what_the_model_was_trained_on(tmp_cache, tmp_path):
+    """``shapes`` in a checkpoint: a point-cloud run's model is not trilaterated between point
+    clouds by the matcher (:func:`torchfmap.match`); a mesh run's is."""
+    from torchfmap.learned import load_model
+
+    run = fit(smoke_config("trainer.max_steps=2", "data.shapes_as=pointcloud"), out=tmp_path / "pc", quiet=True)
+    assert load_model(run["last_ckpt"]).config["shapes"] == "pointcloud"
+    assert FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8).config["shapes"] == "mesh"
+    with pytest.raises(ValueError, match="unknown shapes 'points'"):
+        FMapModule(k_eig=24, k=8, shapes="points")
+
+
 def test_partial_training_pairs_parts_with_full_shapes(tmp_cache):
     """data.partial: each training shape also gives a cut and a holed part, kept at its full
     shape's scale, paired as y with the other full shapes; validation pairs are parts of the

@@ -126,11 +126,11 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     inverses for the source, turn the network's xyz input; the two maps that score best, and the
     unturned one, are compared after ZoomOut),
     with_classical (also run the classical pipeline and keep the map closer to an isometry).
-    With a point cloud on either side, each map after ZoomOut also competes after geodesic
-    trilateration and ZoomOut again (what repairs a mesh-trained model's maps there; a model
-    trained on point clouds mostly does better without); the smallest ``‖CᵀC − I‖`` is kept
-    (``MatchResult.scores``: ``"model"``, ``"adapted"``, ``"rotated<i>"``/``"prealigned<i>"``,
-    each also ``"…+geodesic"``).
+    With a point cloud on either side and a model trained on meshes, each map after ZoomOut also
+    competes after geodesic trilateration and ZoomOut again (what repairs a mesh-trained model's
+    maps there; a model trained on point clouds, ``config["shapes"] == "pointcloud"``, does better
+    without and is not trilaterated); the smallest ``‖CᵀC − I‖`` is kept (``MatchResult.scores``:
+    ``"model"``, ``"adapted"``, ``"rotated<i>"``/``"prealigned<i>"``, each also ``"…+geodesic"``).
 
     Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
     100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for a model), step (5 on
@@ -202,21 +202,19 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         C, p2p, scores = _classical(X, Y, o, tick, lm)
         res = MatchResult(p2p, C, "classical", tick.timings, scores)
     else:
-        if isinstance(model, str) and model in MESH_MODELS and X.faces is None and Y.faces is None:
-            warnings.warn(f"two point clouds with the mesh-trained model {model!r}: 'pretrained_pointcloud' was "
-                          "trained on point clouds and is more accurate on them", UserWarning, stacklevel=2)
         from .learned import load_model
 
-        res = _learned(X, Y, load_model(model), o, tick, lm)
+        net = load_model(model)
+        if net.config.get("shapes", "mesh") == "mesh" and X.faces is None and Y.faces is None:
+            name = f" {model!r}" if isinstance(model, str) else ""
+            warnings.warn(f"two point clouds with the mesh-trained model{name}: 'pretrained_pointcloud' was "
+                          "trained on point clouds and is more accurate on them", UserWarning, stacklevel=2)
+        res = _learned(X, Y, net, o, tick, lm)
     res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]  # every vertex as given (identity for clean shapes)
     if landmarks is not None:
         pairs = np.asarray(landmarks, dtype=np.int64)
         res.p2p_s2t[pairs[:, 0]] = pairs[:, 1]
     return res
-
-
-#: Shipped names of mesh-trained models: given two point clouds, :func:`match` warns and names the point-cloud model.
-MESH_MODELS = ("pretrained", "faust_r")
 
 
 def _at_scale(source: Any, full: PreparedShape, cache: bool) -> PreparedShape:
@@ -509,12 +507,13 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
         refined = [(c, adjoint_fmap_to_pointmap(c, phi_x, phi_y)) for c in candidates]
         p2ps = [p for _, p in refined]
-    if zoom is not None and (X.faces is None or Y.faces is None):
+    if zoom is not None and (X.faces is None or Y.faces is None) and cfg.get("shapes", "mesh") == "mesh":
         # On a point cloud the mesh-trained features misplace whole regions (the point-cloud
         # Laplacian is not the one they were trained on); geodesic trilateration moves them back
         # and ZoomOut smooths what it leaves coarse (FAUST_r point clouds: benchmarks/RESULTS.md).
         # Every candidate competes repaired and as it is: an adapted map must meet the repaired
-        # network map, and a model trained on point clouds loses by the repair (6.08 against 3.03).
+        # network map. A model trained on point clouds loses by the repair (6.08 against 3.03),
+        # and ‖CᵀC − I‖ still picked a repaired map on one pair of eight (087 → 089: 5.64 against 4.55).
         k0 = min(POINT_CLOUD_REZOOM_FROM, zoom)
         solvers = (heat_solver(Y.verts, Y.faces), heat_solver(X.verts, X.faces))  # shared by the candidates
         repaired = [_trilaterated(p, X, Y, bx, by, k0, zoom, int(o["step"]), samples, held, solvers) for p in p2ps]

@@ -66,6 +66,7 @@ class FMapModule(FMapNet, L.LightningModule):
         up_axis: str = "z",
         lap_mask: str = "difference",
         w_partial_orth: float = 1.0,
+        shapes: str = "mesh",
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
@@ -73,7 +74,7 @@ class FMapModule(FMapNet, L.LightningModule):
                          out_channels=out_channels, dropout=dropout, n_layers=n_layers, k=k, lam=lam, mask=mask,
                          w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, tau=tau, n_soft=n_soft,
                          soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask,
-                         w_partial_orth=w_partial_orth)
+                         w_partial_orth=w_partial_orth, shapes=shapes)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0

@@ -115,6 +115,7 @@ def build(cfg: Mapping[str, Any], out: str | os.PathLike):
     model_cfg.setdefault("n_wks", dm.n_wks)
     model_cfg.setdefault("k_eig", dm.k_eig)
     model_cfg.setdefault("up_axis", str(dm.augment.get("up_axis", "z")))
+    model_cfg.setdefault("shapes", dm.shapes_as or "mesh")
     module = FMapModule(**model_cfg)
 
     tcfg = {**_TRAINER_DEFAULTS, **cfg["trainer"]}
