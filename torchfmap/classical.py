@@ -14,7 +14,8 @@ Conventions are the package's (:mod:`torchfmap`): ``C_xy`` ``[k_y, k_x]``, ``p2p
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -22,7 +23,7 @@ import scipy.sparse as sp
 __all__ = [
     "spectral_descriptor_arrays", "landmark_wks_arrays", "laplacian_mask", "commutativity_operators",
     "orientation_operators", "solve_fmap", "nearest", "adjoint_pointmap", "pointmap", "pointmap_to_fmap",
-    "zoomout", "icp_refine", "orthogonality_error", "select",
+    "zoomout", "zoomout_iterations", "icp_refine", "orthogonality_error", "select",
 ]
 
 #: Landmarks: wave-kernel energies per landmark descriptor, and the (relative) weight of the
@@ -319,22 +320,43 @@ def zoomout(C_xy: np.ndarray, evecs_x: np.ndarray, evecs_y: np.ndarray, mass_y: 
             fixed_s = (np.arange(sx.size - L, sx.size), np.arange(sy.size - L, sy.size))
         phi_x, phi_y, m_y = evecs_x[sx], evecs_y[sy], None
 
-    def to_p2p(C, ex, ey, hold):
-        p2p = adjoint_pointmap(C, ex, ey)
-        if hold is not None:
-            p2p[hold[1]] = hold[0]
+    return zoomout_iterations(C_xy, (phi_x, phi_y, m_y, fixed_s), (evecs_x, evecs_y, mass_y, fixed), k_final, step,
+                              adjoint_pointmap, pointmap_to_fmap, resample=samples is not None)
+
+
+def zoomout_iterations(C_xy: Any, sampled: tuple, full: tuple, k_final: int, step: int, convert: Callable,
+                       project: Callable, resample: bool) -> tuple[Any, Any]:
+    """ZoomOut's iterations on any array type (numpy here, torch in :func:`torchfmap.fmap.zoomout`):
+    ``(C_xy [k_final, k_final], p2p_yx [n_y])``.
+
+    Args:
+        sampled: ``(Φ_x, Φ_y, m_y, hold)`` the rows the intermediate iterations run on (all
+            vertices, or samples with ``m_y`` ``None``), ``hold`` ``(idx_x, idx_y)`` indices into
+            them kept matched (or ``None``).
+        full: the same at full resolution, for the final extraction.
+        convert: ``(C, Φ_x, Φ_y) ↦ p2p_yx``; project: ``(p2p_yx, Φ_x, Φ_y, m_y) ↦ C_xy``.
+        resample: the iterations ran on samples: one more full-resolution projection and
+            extraction removes the sampling's aliasing.
+    """
+    phi_x, phi_y, m_y, hold_s = sampled
+    evecs_x, evecs_y, mass_y, hold = full
+
+    def to_p2p(C, ex, ey, held):
+        p2p = convert(C, ex, ey)
+        if held is not None:
+            p2p[held[1]] = held[0]
         return p2p
 
     C = C_xy
     ky, kx = C.shape
     while max(ky, kx) < k_final:
-        p2p = to_p2p(C, phi_x, phi_y, fixed_s)
+        p2p = to_p2p(C, phi_x, phi_y, hold_s)
         ky, kx = min(ky + step, k_final), min(kx + step, k_final)
-        C = pointmap_to_fmap(p2p, phi_x[:, :kx], phi_y[:, :ky], m_y)
-    p2p = to_p2p(C, evecs_x, evecs_y, fixed)
-    if samples is not None:  # one full-resolution projection and extraction removes the sampling's aliasing
-        C = pointmap_to_fmap(p2p, evecs_x[:, :k_final], evecs_y[:, :k_final], mass_y)
-        p2p = to_p2p(C, evecs_x, evecs_y, fixed)
+        C = project(p2p, phi_x[:, :kx], phi_y[:, :ky], m_y)
+    p2p = to_p2p(C, evecs_x, evecs_y, hold)
+    if resample:
+        C = project(p2p, evecs_x[:, :k_final], evecs_y[:, :k_final], mass_y)
+        p2p = to_p2p(C, evecs_x, evecs_y, hold)
     return C, p2p
 
 

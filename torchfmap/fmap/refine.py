@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from ..classical import zoomout_iterations
 from .convert import adjoint_fmap_to_pointmap, fmap_to_pointmap, pointmap_to_fmap
 
 __all__ = ["icp_refine", "zoomout"]
@@ -88,21 +89,6 @@ def zoomout(
                        torch.arange(sy.numel() - L, sy.numel(), device=sy.device))
         phi_x, phi_y, m_y = evecs_x[sx], evecs_y[sy], None
 
-    def to_p2p(C, ex, ey, hold):
-        p2p = convert(C, ex, ey)
-        if hold is not None:
-            p2p[hold[1]] = hold[0]
-        return p2p
-
-    C = C_xy
-    ky, kx = C.shape
-    while max(ky, kx) < k_final:
-        p2p = to_p2p(C, phi_x, phi_y, fixed_s)
-        ky, kx = min(ky + step, k_final), min(kx + step, k_final)
-        C = pointmap_to_fmap(p2p, phi_x[:, :kx], phi_y[:, :ky], m_y)
-    p2p = to_p2p(C, evecs_x, evecs_y, fixed)
-    if samples is not None:
-        # One full-resolution projection and extraction removes the sampling's aliasing.
-        C = pointmap_to_fmap(p2p, evecs_x[:, :k_final], evecs_y[:, :k_final], mass_y)
-        p2p = to_p2p(C, evecs_x, evecs_y, fixed)
+    C, p2p = zoomout_iterations(C_xy, (phi_x, phi_y, m_y, fixed_s), (evecs_x, evecs_y, mass_y, fixed), k_final, step,
+                                convert, pointmap_to_fmap, resample=samples is not None)
     return (C, p2p) if return_p2p else C
