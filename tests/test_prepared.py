@@ -98,4 +98,5 @@ def test_background_children_solve_several_shapes_and_draw_zoomouts_samples(tmp_
         grads = s._memo[("gradients", None)]  # the DiffusionNet operators, from the child too, and cached
         for name, want in gradient_arrays(s.verts, s.faces).items():
             np.testing.assert_array_equal(grads[name], want)
-        assert s.in_cache(20, gradients=True)
+    # on disk too: a new prepared copy of each shape finds the basis and the gradient operators there
+    assert all(PreparedShape(make_bumpy_sphere(3, seed=i)).in_cache(20, gradients=True) for i in range(3))

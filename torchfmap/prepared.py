@@ -195,9 +195,9 @@ class PreparedShape:
             return False
         if not self.cache:
             return not gradients and not wks
-        d = cache_dir(self.cache_dir)
-        if gradients and not (d / f"{self._gradient_entry(_K_NEIGHBORS)}.npz").exists():
+        if gradients and not self.has_gradient_arrays():
             return False
+        d = cache_dir(self.cache_dir)
         return not wks or (d / f"{self._wks_entry(wks, k, reference)}.npz").exists()
 
     def basis_arrays(self, k: int, *, mass: str = "lumped", potential: np.ndarray | None = None,
@@ -328,7 +328,7 @@ class PreparedShape:
     def gradient_arrays(self, k_neighbors: int = _K_NEIGHBORS) -> dict[str, np.ndarray]:
         """Tangent frames ``[n, 3, 3]`` and the gradient operators as COO arrays (``rows``, ``cols``,
         ``vals_x``, ``vals_y``) of :func:`torchfmap.gradients.gradient_operators`, cached on disk."""
-        memo_key = ("gradients", k_neighbors if self.faces is None else None)
+        memo_key = self._gradient_memo_key(k_neighbors)
         if memo_key in self._memo:
             return self._memo[memo_key]
         entry = load_entry(self._gradient_entry(k_neighbors), self.cache_dir) if self.cache else None
@@ -342,9 +342,17 @@ class PreparedShape:
 
     def store_gradient_arrays(self, entry: dict[str, np.ndarray], k_neighbors: int = _K_NEIGHBORS) -> None:
         """Keep gradient arrays computed elsewhere (a background child): in memory, and in the cache."""
-        self._memo[("gradients", k_neighbors if self.faces is None else None)] = entry
+        self._memo[self._gradient_memo_key(k_neighbors)] = entry
         if self.cache:
             save_entry(self._gradient_entry(k_neighbors), entry, self.cache_dir)
+
+    def has_gradient_arrays(self, k_neighbors: int = _K_NEIGHBORS) -> bool:
+        """Whether :meth:`gradient_arrays` is held in memory or in the cache (nothing to compute)."""
+        return self._gradient_memo_key(k_neighbors) in self._memo or bool(
+            self.cache and (cache_dir(self.cache_dir) / f"{self._gradient_entry(k_neighbors)}.npz").exists())
+
+    def _gradient_memo_key(self, k_neighbors: int) -> tuple:
+        return ("gradients", k_neighbors if self.faces is None else None)
 
     def _gradient_entry(self, k_neighbors: int) -> str:
         return f"{self.key}-gradops-v{_GRAD_VERSION}" + (f"-nn{k_neighbors}-o{_CLOUD_NORMALS_VERSION}" if self.faces is None else "")
@@ -494,8 +502,7 @@ def _prefetch(shapes: Sequence[PreparedShape], k: int, samples: int | None,
     from .gradients import gradient_arrays
 
     def grads(s: PreparedShape) -> dict[str, np.ndarray] | None:
-        if not gradients or ("gradients", None if s.faces is not None else _K_NEIGHBORS) in s._memo or (
-                s.cache and (cache_dir(s.cache_dir) / f"{s._gradient_entry(_K_NEIGHBORS)}.npz").exists()):
+        if not gradients or s.has_gradient_arrays():
             return None
         return gradient_arrays(s.verts, s.faces, k_neighbors=_K_NEIGHBORS)
 
