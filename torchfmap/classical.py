@@ -2,11 +2,11 @@
 ICP, point-map extraction and selection, without torch.
 
 Why a numpy implementation beside the torch kernels of :mod:`torchfmap.fmap` and
-:mod:`torchfmap.descriptors`: importing torch takes 1.0–1.8 s, half of a classical
+:mod:`torchfmap.descriptors`: importing torch takes 1.0–2.5 s, half or more of a classical
 ``torchfmap match`` in a fresh process, and none of the classical work needs autograd or a GPU
 (``benchmarks/cli.py``; figures in ``benchmarks/RESULTS.md``). :func:`torchfmap.match` runs its
-classical path here, so the command line answers a classical match without ever importing
-torch. The torch kernels stay for what needs them: batches, gradients, GPUs, the learned path.
+classical path on these kernels, so the command line answers a classical match without ever
+importing torch. The torch kernels stay for what needs them: batches, gradients, GPUs, the learned path.
 ``tests/test_classical_arrays.py`` holds each kernel here to its torch counterpart.
 
 Conventions are the package's (:mod:`torchfmap`): ``C_xy`` ``[k_y, k_x]``, ``p2p_yx`` ``[n_y]``
