@@ -344,13 +344,12 @@ def _check_sizes(k: int, what: str, *shapes: PreparedShape) -> None:
         s.check_k(k, what)
 
 
-def _sample_sets(X: PreparedShape, Y: PreparedShape, n: int | None, device=None):
-    """``(idx_x, idx_y)`` farthest-point samples of ``n`` vertices for sampled ZoomOut, or ``None``."""
-    import torch
-
+def _sample_sets(X: PreparedShape, Y: PreparedShape, n: int | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(idx_x, idx_y)`` farthest-point samples of ``n`` vertices for sampled ZoomOut, or ``None``
+    (no count, or not fewer than the smaller shape's vertices)."""
     if n is None or n >= min(X.n_verts, Y.n_verts):
         return None
-    return tuple(torch.as_tensor(s.samples(n), device=device) for s in (X, Y))
+    return X.samples(n), Y.samples(n)
 
 
 def _classical_bases(X: PreparedShape, Y: PreparedShape, name: str, k: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -377,16 +376,11 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
     tick("bases")
     spec = (o["descriptors"], int(o["n_descr"]), int(o["descr_step"]), k_basis)
     dx, dy = X.descriptor_arrays(*spec), Y.descriptor_arrays(*spec)
-    if lm is not None:  # landmark wave kernels, shared by every solve size
-        ex_l, vx_l, mx_l = X.basis_arrays(k_basis)
-        ey_l, vy_l, my_l = Y.basis_arrays(k_basis)
-        dx = np.concatenate([dx, cl.landmark_wks_arrays(ex_l, vx_l, mx_l, lm[1])], 1)
-        dy = np.concatenate([dy, cl.landmark_wks_arrays(ey_l, vy_l, my_l, lm[0])], 1)
+    if lm is not None:  # landmark wave kernels (of the Laplacian basis, as the descriptors), shared by every solve size
+        dx = np.concatenate([dx, cl.landmark_wks_arrays(*X.basis_arrays(k_basis), lm[1])], 1)
+        dy = np.concatenate([dy, cl.landmark_wks_arrays(*Y.basis_arrays(k_basis), lm[0])], 1)
     tick("descriptors")
-    samples = None
-    n_samples = o["zoomout_samples"]
-    if o["refine"] == "zoomout" and n_samples is not None and n_samples < min(X.n_verts, Y.n_verts):
-        samples = (X.samples(n_samples), Y.samples(n_samples))
+    samples = _sample_sets(X, Y, o["zoomout_samples"]) if o["refine"] == "zoomout" else None
     with_orient = o["w_orient"] > 0 and X.faces is not None and Y.faces is not None
     maps = []
     for k in k_inits:
@@ -498,7 +492,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     tick("prealign" if prealign else "rotations" if rotations > 1 else "fmap")
     if zoom is not None:
         bx, by = X.basis(zoom, dtype=dtype, device=device), Y.basis(zoom, dtype=dtype, device=device)
-        samples = _sample_sets(X, Y, o["zoomout_samples"], device=device)
+        samples = _sample_sets(X, Y, o["zoomout_samples"])
+        samples = None if samples is None else tuple(torch.as_tensor(i, device=device) for i in samples)
         held = None if lm is None else (torch.as_tensor(lm[1], device=device), torch.as_tensor(lm[0], device=device))
         refined = [zoomout(c, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
                            landmarks=held, return_p2p=True) for c in candidates]
