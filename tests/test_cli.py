@@ -209,9 +209,11 @@ def test_precomputed_basis_is_used_by_match(tiny_dataset, tmp_cache, tmp_path, c
 
 
 def test_model_options_reach_the_matcher(pair_files, tmp_path, capsys, monkeypatch):
-    """--model and the options given reach torchfmap.match; options left out are the library's to choose."""
+    """--model and the options given reach torchfmap.match; options left out are the library's to
+    choose. The model is read frozen (no torch) unless an option needs the torch model."""
     import torch
 
+    import torchfmap.frozen
     import torchfmap.learned
     import torchfmap.matching
     from torchfmap.matching import MatchResult
@@ -226,9 +228,15 @@ def test_model_options_reach_the_matcher(pair_files, tmp_path, capsys, monkeypat
 
     monkeypatch.setattr(torchfmap.matching, "match", fake_match)
     monkeypatch.setattr(torchfmap.learned, "load_model", lambda name: f"loaded {name}")
+    monkeypatch.setattr(torchfmap.frozen, "load_frozen", lambda name: f"frozen {name}")
     out = tmp_path / "m.txt"
     assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model"]) == 0
-    assert seen == {"model": "loaded my-model", "cache": True}  # the model's size decides ZoomOut's
+    assert seen == {"model": "frozen my-model", "cache": True}  # the model's size decides ZoomOut's
+    assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--finetune-steps", "3"]) == 0
+    assert seen == {"model": "loaded my-model", "finetune_steps": 3, "cache": True}
+    monkeypatch.setattr(torchfmap.frozen, "load_frozen", lambda name: None)  # a checkpoint only torch can read
+    assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model"]) == 0
+    assert seen["model"] == "loaded my-model"
     assert (read_map(out) == 0).all()
     assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--k-final", "60"]) == 0
     assert seen["k_final"] == 60

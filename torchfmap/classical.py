@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 __all__ = [
     "spectral_descriptor_arrays", "landmark_wks_arrays", "laplacian_mask", "commutativity_operators",
-    "orientation_operators", "solve_fmap", "nearest", "adjoint_pointmap", "pointmap", "pointmap_to_fmap",
+    "orientation_operators", "solve_fmap", "regularized_fmap", "nearest", "adjoint_pointmap", "pointmap", "pointmap_to_fmap",
     "zoomout", "zoomout_iterations", "icp_refine", "orthogonality_error", "select",
 ]
 
@@ -205,9 +205,7 @@ def solve_fmap(coef_x: np.ndarray, coef_y: np.ndarray, evals_x: np.ndarray, eval
     use_points = w_points > 0 and points is not None and points[0].shape[0] > 0
     AAt, rhs = coef_x @ coef_x.T, coef_y @ coef_x.T  # row i of C solves (AAᵀ + λ diag(D_i)) c_i = A b_i
     if not terms and not use_points:
-        H = np.repeat(AAt[None], ky, 0)
-        H[:, np.arange(kx), np.arange(kx)] += (w_lap / max(w_desc, 1e-300)) * D
-        return np.linalg.solve(H, rhs[..., None])[..., 0]
+        return _solve_rows(AAt, rhs, (w_lap / max(w_desc, 1e-300)) * D)
     H = w_desc * np.kron(np.eye(ky), AAt) + w_lap * np.diag(D.reshape(-1))
     g = w_desc * rhs.reshape(-1)
     for w, (Ox, Oy) in terms:
@@ -219,6 +217,26 @@ def solve_fmap(coef_x: np.ndarray, coef_y: np.ndarray, evals_x: np.ndarray, eval
         H += w_points * np.kron(P.T @ P, np.eye(kx))
         g = g + w_points * (P.T @ Q).reshape(-1)
     return np.linalg.solve(H, g).reshape(ky, kx)
+
+
+def _solve_rows(AAt: np.ndarray, rhs: np.ndarray, lamD: np.ndarray) -> np.ndarray:
+    """``C`` ``[k_y, k_x]`` whose row ``i`` solves ``(A Aᵀ + diag(lamD_i)) c_i = rhs_i``."""
+    kx = AAt.shape[0]
+    H = np.repeat(AAt[None], rhs.shape[0], 0)
+    H[:, np.arange(kx), np.arange(kx)] += lamD
+    return np.linalg.solve(H, rhs[..., None])[..., 0]
+
+
+def regularized_fmap(coef_x: np.ndarray, coef_y: np.ndarray, evals_x: np.ndarray, evals_y: np.ndarray, lam: float,
+                     mask: str = "resolvent") -> np.ndarray:
+    """The regularised map of a network's features (:func:`torchfmap.nn.functional.regularized_fmap`,
+    unbatched): ``C_xy`` ``[k_y, k_x]`` minimising ``‖C A − B‖² + λ Σ_ij D_ij C_ij²`` for
+    ``coef_x`` ``A`` ``[k_x, d]``, ``coef_y`` ``B`` ``[k_y, d]``; the weight is absolute, not relative
+    as in :func:`solve_fmap`. Runs in the inputs' precision."""
+    if coef_x.shape[-1] != coef_y.shape[-1]:
+        raise ValueError(f"descriptor counts differ: {coef_x.shape[-1]} on X, {coef_y.shape[-1]} on Y")
+    D = laplacian_mask(evals_x, evals_y, mask).astype(coef_x.dtype)
+    return _solve_rows(coef_x @ coef_x.T, coef_y @ coef_x.T, lam * D)
 
 
 # ------------------------------------------------------------------------------------ point maps

@@ -479,21 +479,28 @@ def _zoomout_samples(args: argparse.Namespace) -> int | None:
 
 
 def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
-    """``torchfmap.match`` with this command's options, imported (with the model, torch) while the
-    bases (and ZoomOut's samples) of ``shapes`` are computed in forked processes (torch takes about
-    as long to load as two bases to solve). The classical path never imports torch."""
+    """``torchfmap.match`` with this command's options, imported while the bases (and ZoomOut's
+    samples, a model's gradient operators) of ``shapes`` are computed in forked processes. The
+    classical path never imports torch, nor a model frozen into numpy (:mod:`torchfmap.frozen`);
+    a model whose options need torch imports it there (torch takes about as long to load as two
+    bases to solve)."""
     from .prepared import bases_in_background
 
     k = _basis_size(args)
+    kwargs = _match_kwargs(args)
     with bases_in_background(shapes, k, _zoomout_samples(args), gradients=args.model is not None):
-        from .matching import match
+        from .matching import match, model_needs_torch
 
         model = None
         if args.model is not None:
-            from .learned import load_model
+            from .frozen import load_frozen
 
-            model = load_model(args.model)
-    kwargs = _match_kwargs(args)
+            if not kwargs.get("partial") and not model_needs_torch(resolve_options(True, kwargs)):
+                model = load_frozen(args.model)
+            if model is None:
+                from .learned import load_model
+
+                model = load_model(args.model)
 
     def run(source, target, **extra):
         try:

@@ -18,7 +18,7 @@ MATCH_BASES = ("laplacian", "cmh", "cmm")
 #: Options of the learned path and their defaults (``k``: the model's; ``up_axis``: the model's).
 MODEL_DEFAULTS = dict(k=None, finetune_steps=0, finetune_lr=None, rotations=1, up_axis=None, prealign=False,
                       with_classical=False)
-#: ZoomOut's defaults on each path (``"auto"``: from the model's size, :func:`torchfmap.learned.zoomout_size`).
+#: ZoomOut's defaults on each path (``"auto"``: from the model's size, :func:`zoomout_size`).
 REFINE_DEFAULTS = {"classical": dict(k_final=100, step=5), "model": dict(k_final="auto", step=5)}
 #: The basis a shipped-size model needs at most with ZoomOut's default sizes (the command line
 #: starts solving it while torch loads).
@@ -119,3 +119,14 @@ SYMMETRY_K_FINAL = 80
 #: (pairwise 8.31, exact), come to 1.86 from 100.
 CZO_DEFAULTS = {"k_init": None, "k_final": 200, "step": 10, "latent_ratio": 0.9, "weighting": "both",
                 "isometric": True, "samples": 1500}
+
+
+def zoomout_size(k: int) -> int:
+    """The ZoomOut size that refines a network's ``k × k`` map: ``min(200, max(100, 2k))``.
+
+    Measured on FAUST_r test pairs: for a k = 50 model, 100 (1.67) did as well as 150 (1.67) and
+    better than 200 (1.72) on 32 pairs; for a k = 128 model (an early checkpoint, 10 pairs),
+    ZoomOut 128 → 200 gave 1.41, while restarting from the map's top-left 50 × 50 block lost what
+    the network had learned (1.70 to 128, 1.75 to 200).
+    """
+    return int(min(200, max(100, 2 * int(k))))

@@ -2,7 +2,7 @@
 
     import torchfmap as tfm
     res = tfm.match("a.off", "b.off")                          # classical: WKS → solve (k=20, 30) → ZoomOut →100
-    res = tfm.match("a.off", "b.off", model="pretrained")      # learned: network → regularised solve → ZoomOut
+    res = tfm.match("a.off", "b.off", model="pretrained")      # learned: network → regularised solve → ZoomOut (numpy)
     res.p2p_s2t                                                # [n_source] target vertex of each source vertex
     res.fmap_t2s                                               # C: target coefficients → source coefficients
 
@@ -33,7 +33,8 @@ import numpy as np
 from . import classical as cl
 from .defaults import (CLASSICAL_DEFAULTS, LANDMARK_K_INIT, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS,
                        PARTIAL_K_FINAL, PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, REFINE_DEFAULTS,
-                       check_partial_options, classical_basis_size, init_sizes, resolve_options)
+                       check_partial_options, classical_basis_size, init_sizes, resolve_options, zoomout_size)
+from .frozen import FrozenModel, load_frozen, network_arrays
 from .prepared import PreparedShape, ensure_bases, landmark_vertices, prepare
 from .shape import Shape
 from .timing import StageTimer
@@ -41,7 +42,8 @@ from .timing import StageTimer
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "CLASSICAL_DEFAULTS", "MODEL_DEFAULTS"]
+__all__ = ["MatchResult", "match", "match_shapes", "match_with_model", "model_needs_torch", "CLASSICAL_DEFAULTS",
+           "MODEL_DEFAULTS"]
 
 #: A part with several boundary loops that covers at least this fraction of the full shape's area
 #: counts as holed: filled, it is nearly the whole shape, and its candidates are scored as
@@ -103,6 +105,10 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
             share their bases, descriptors and operators between calls.
         model: ``None`` for the classical pipeline, or a learned model: ``"pretrained"``, a
             checkpoint path, or a :class:`~torchfmap.nn.FMapNet` (see :func:`~torchfmap.load_model`).
+            A name or path runs frozen, on numpy without importing torch
+            (:mod:`torchfmap.frozen`, the same maps up to float32 rounding), unless an option
+            needs the torch model (:func:`model_needs_torch`; partial shapes; the geodesic repair
+            of a mesh-trained model's maps on point clouds); an ``FMapNet`` always runs on torch.
 
     Classical options (refused with a model): descriptors (``"wks"``, ``"hks"``, ``"wks+hks"``),
     n_descr, descr_step (energies and the stride kept), k_init (size of the solved map, or several
@@ -202,14 +208,20 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         C, p2p, scores = _classical(X, Y, o, tick, lm)
         res = MatchResult(p2p, C, "classical", tick.timings, scores)
     else:
-        from .learned import load_model
+        frozen = None if model_needs_torch(o) else load_frozen(model)
+        if frozen is not None and frozen.config["shapes"] == "mesh" and o["refine"] == "zoomout" and (
+                X.faces is None or Y.faces is None):
+            frozen = None  # the geodesic repair of a mesh model's maps on point clouds runs on torch
+        net = frozen
+        if net is None:
+            from .learned import load_model
 
-        net = load_model(model)
+            net = load_model(model)
         if net.config.get("shapes", "mesh") == "mesh" and X.faces is None and Y.faces is None:
             name = f" {model!r}" if isinstance(model, str) else ""
             warnings.warn(f"two point clouds with the mesh-trained model{name}: 'pretrained_pointcloud' was "
                           "trained on point clouds and is more accurate on them", UserWarning, stacklevel=2)
-        res = _learned(X, Y, net, o, tick, lm)
+        res = _learned(X, Y, net, o, tick, lm) if frozen is None else _frozen(X, Y, frozen, o, tick, lm)
     res.p2p_s2t = X.from_core[res.p2p_s2t[Y.to_core]]  # every vertex as given (identity for clean shapes)
     if landmarks is not None:
         pairs = np.asarray(landmarks, dtype=np.int64)
@@ -421,6 +433,55 @@ def _classical(X: PreparedShape, Y: PreparedShape, o: dict[str, Any], tick: Stag
     return maps[best][0], maps[best][1], {f"k{k}": v for k, v in zip(k_inits, scores)}
 
 
+def model_needs_torch(o: dict[str, Any]) -> bool:
+    """Whether the learned path's options ``o`` (:func:`~torchfmap.defaults.resolve_options`) ask
+    for what only the torch model does: test-time fine-tuning, orientation searches, the classical
+    competitor (partial matching, too, runs on torch). Without them a checkpoint runs frozen
+    (:mod:`torchfmap.frozen`), without torch."""
+    return bool(o["finetune_steps"] > 0 or int(o["rotations"]) > 1 or o["prealign"] or o["with_classical"])
+
+
+def _model_sizes(cfg: dict[str, Any], o: dict[str, Any]) -> tuple[int, int, int | None]:
+    """``(k, k_eig, zoom)``: the network's map size, its eigenpairs, and ZoomOut's size (``None``: no ZoomOut)."""
+    k, k_eig = int(cfg["k"] if o["k"] is None else o["k"]), int(cfg["k_eig"])
+    if not 1 <= k <= k_eig:
+        raise ValueError(f"k={k} must lie in [1, the model's k_eig={k_eig}]")
+    zoom = None
+    if o["refine"] == "zoomout":
+        zoom = zoomout_size(k) if o["k_final"] == "auto" else int(o["k_final"])
+        if zoom <= k:
+            raise ValueError(f"ZoomOut to {zoom} would not grow the network's map of size k={k}")
+    return k, k_eig, zoom
+
+
+def _frozen(X: PreparedShape, Y: PreparedShape, model: FrozenModel, o: dict[str, Any], tick: StageTimer,
+            lm: tuple[np.ndarray, np.ndarray] | None = None) -> MatchResult:
+    """The learned path without torch: the frozen network's features, its regularised map, then
+    ZoomOut (or the adjoint point map) on :mod:`torchfmap.classical`, all in float32 as the torch
+    model runs on the CPU."""
+    cfg = model.config
+    k, k_eig, zoom = _model_sizes(cfg, o)
+    k_all = max(k_eig, zoom or 0)
+    _check_sizes(k_all, "k_final" if k_all == zoom else "k_eig", X, Y)
+    ensure_bases([X, Y], k_all)
+    tick("bases")
+    x, y = network_arrays(X, cfg), network_arrays(Y, cfg)
+    tick("operators")
+    fx, fy = model.features(x), model.features(y)
+    tick("features")
+    C = model.fmap(fx, fy, x, y, k)
+    tick("fmap")
+    if zoom is None:
+        p2p = cl.adjoint_pointmap(C, x["evecs"][:, :k], y["evecs"][:, :k])
+        tick("pointmap")
+    else:
+        (_, vx, _), (_, vy, my) = ((a.astype(np.float32) for a in s.basis_arrays(zoom)) for s in (X, Y))
+        C, p2p = cl.zoomout(C, vx, vy, my, zoom, int(o["step"]), samples=_sample_sets(X, Y, o["zoomout_samples"]),
+                            landmarks=None if lm is None else (lm[1], lm[0]))
+        tick("refine")
+    return MatchResult(p2p, C, "model", tick.timings)
+
+
 def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: StageTimer,
              lm: tuple[np.ndarray, np.ndarray] | None = None) -> MatchResult:
     import torch
@@ -430,17 +491,9 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     from .fmap.distances import heat_solver
     from .fmap.quality import select_pointmap
     from .fmap.refine import zoomout
-    from .learned import zoomout_size
 
     cfg = net.config
-    k, k_eig = int(cfg["k"] if o["k"] is None else o["k"]), int(cfg["k_eig"])
-    if not 1 <= k <= k_eig:
-        raise ValueError(f"k={k} must lie in [1, the model's k_eig={k_eig}]")
-    zoom = None
-    if o["refine"] == "zoomout":
-        zoom = zoomout_size(k) if o["k_final"] == "auto" else int(o["k_final"])
-        if zoom <= k:
-            raise ValueError(f"ZoomOut to {zoom} would not grow the network's map of size k={k}")
+    k, k_eig, zoom = _model_sizes(cfg, o)
     rotations = int(o["rotations"])
     if rotations > 1 and cfg["input"] == "wks":
         raise ValueError(f"option rotations applies to models that read coordinates; this one reads WKS "

@@ -250,7 +250,7 @@ class PreparedShape:
 
         return torch.as_tensor(self.descriptor_arrays(kind, n_descr, step, k))
 
-    def wks_input(self, n_wks: int, k: int, reference: "PreparedShape | None" = None) -> "torch.Tensor":
+    def wks_input_arrays(self, n_wks: int, k: int, reference: "PreparedShape | None" = None) -> np.ndarray:
         """``[n, n_wks]`` float64 WKS of all energies (the network input of WKS models), cached on disk.
 
         ``reference``: for a part (prepared at its full shape's scale), the full shape whose energy
@@ -259,23 +259,27 @@ class PreparedShape:
         is shifted by its smaller area and changes every channel."""
         memo_key = ("wks_input", n_wks, k, None if reference is None else reference.key)
         if memo_key not in self._memo:
-            import torch
-
             entry_name = self._wks_entry(n_wks, k, reference)
             stored = load_entry(entry_name, self.cache_dir) if self.cache else None
             if stored is None:
                 if reference is None:
-                    w = self.descriptors("wks", n_wks, 1, k)
+                    w = self.descriptor_arrays("wks", n_wks, 1, k)
                 else:
-                    from .descriptors import spectral_descriptors
+                    from .descriptors import spectral_descriptors  # a reference grid: the torch kernel
 
-                    w = spectral_descriptors(self.basis(k), "wks", n_wks, 1, reference=reference.basis(k))
+                    w = spectral_descriptors(self.basis(k), "wks", n_wks, 1, reference=reference.basis(k)).numpy()
                 if self.cache:
-                    save_entry(entry_name, {"wks": w.numpy()}, self.cache_dir)
+                    save_entry(entry_name, {"wks": w}, self.cache_dir)
             else:
-                w = torch.as_tensor(stored["wks"], dtype=torch.float64)
+                w = np.asarray(stored["wks"], dtype=np.float64)
             self._memo[memo_key] = w
         return self._memo[memo_key]
+
+    def wks_input(self, n_wks: int, k: int, reference: "PreparedShape | None" = None) -> "torch.Tensor":
+        """:meth:`wks_input_arrays` as a float64 tensor (sharing its memory)."""
+        import torch
+
+        return torch.as_tensor(self.wks_input_arrays(n_wks, k, reference))
 
     def orientation_arrays(self, kind: str, n_descr: int, step: int, k_descr: int, k: int) -> np.ndarray:
         """``[d, k, k]`` float64 orientation operators (Ren et al. 2018) of the descriptors of

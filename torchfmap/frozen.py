@@ -1,0 +1,159 @@
+"""Trained models frozen into numpy arrays: a checkpoint's feature network and map head, run
+without torch.
+
+    model = load_frozen("pretrained")                     # None if the checkpoint needs torch
+    side_x, side_y = (network_arrays(s, model.config) for s in (X, Y))
+    C_xy = model.fmap(model.features(side_x), model.features(side_y), side_x, side_y)   # [k, k]
+
+Why: a fresh ``torchfmap match --model pretrained`` on a 2-core machine spent 1–2.5 s importing
+torch, more than the whole classical command. Inference alone is a few dense products per block,
+so the matcher (:func:`torchfmap.match`) runs checkpoints this way when nothing it was asked for
+needs torch (fine-tuning, orientation searches, partial shapes, GPUs stay on the torch path).
+Computed in float32 like :class:`~torchfmap.nn.FMapNet` on the CPU; ``tests/test_frozen.py``
+holds the two to each other.
+"""
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from .checkpoints import UnreadableCheckpoint, checkpoint_path, read_checkpoint
+from .classical import regularized_fmap
+
+__all__ = ["FrozenModel", "load_frozen", "network_arrays"]
+
+#: ``LearnedTimeDiffusion``'s floor on the diffusion times (applied at each torch forward).
+_MIN_TIME = 1e-8
+_INPUTS = ("xyz", "wks", "xyz+wks")
+
+
+@dataclass
+class FrozenModel:
+    """A trained :class:`~torchfmap.nn.FMapNet` as arrays, for inference only.
+
+    Attributes:
+        path: the checkpoint it was read from (:func:`~torchfmap.load_model` reads it for torch).
+        config: as ``FMapNet.config`` (``input``, ``n_wks``, ``k_eig``, ``k``, ``lam``, ``mask``,
+            ``up_axis``, ``shapes``, ...).
+        network: ``"diffusionnet"`` or ``"mlp"``.
+        params: the feature network's weights (float32 as trained), named as in the checkpoint
+            less ``net.``.
+    """
+
+    path: Path
+    config: dict[str, Any]
+    network: str
+    params: dict[str, np.ndarray]
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike) -> "FrozenModel":
+        """The model of a ``train.py`` checkpoint.
+
+        Raises:
+            UnreadableCheckpoint: the file holds more than tensors and plain values, or a network
+                or input this module does not run (the torch path does).
+        """
+        path = Path(path)
+        ckpt = read_checkpoint(path)
+        hp = dict(ckpt.get("hyper_parameters") or {})
+        network = hp.get("network", "diffusionnet")
+        network = "mlp" if network == "pointmlp" else network
+        if network not in ("diffusionnet", "mlp") or hp.get("input", "xyz") not in _INPUTS:
+            raise UnreadableCheckpoint(f"{path}: network {network!r} with input {hp.get('input')!r} runs on torch only")
+        params = {k[len("net."):]: np.asarray(v) for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
+        # FMapNet's defaults for what older checkpoints leave out
+        config = dict(input=hp.get("input", "xyz"), n_wks=int(hp.get("n_wks", 128)), k_eig=int(hp.get("k_eig", 128)),
+                      k=int(hp.get("k", 50)), lam=float(hp.get("lam", 1e-3)), mask=hp.get("mask", "resolvent"),
+                      tau=float(hp.get("tau", 0.07)), up_axis=hp.get("up_axis", "z"), shapes=hp.get("shapes", "mesh"))
+        return cls(path, config, network, params)
+
+    def _linears(self, prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``(weight, bias)`` of the linear layers of the ``nn.Sequential`` at ``prefix``, in order
+        (their indices skip the activations and dropouts between them)."""
+        pattern = re.compile(rf"{re.escape(prefix)}\.(\d+)\.weight$")
+        idx = sorted(int(m.group(1)) for m in map(pattern.match, self.params) if m)
+        return [(self.params[f"{prefix}.{i}.weight"], self.params[f"{prefix}.{i}.bias"]) for i in idx]
+
+    def features(self, side: dict[str, Any]) -> np.ndarray:
+        """Per-vertex features ``[n, out_channels]`` float32 of one side (:func:`network_arrays`)."""
+        x = side["feat"]
+        if self.network == "mlp":
+            layers = self._linears("net")
+            for i, (W, b) in enumerate(layers):
+                x = x @ W.T + b
+                if i + 1 < len(layers):
+                    np.maximum(x, 0, out=x)
+            return x
+        p = self.params
+        evals, evecs, mass = side["evals"], side["evecs"], side["mass"]
+        evecs_t_mass = np.ascontiguousarray((evecs * mass[:, None]).T)  # Φᵀ M, once for all blocks
+        h = x @ p["first_lin.weight"].T + p["first_lin.bias"]
+        n_blocks = len({k.split(".")[1] for k in p if k.startswith("blocks.")})
+        for b in range(n_blocks):
+            pre = f"blocks.{b}"
+            t = np.maximum(p[f"{pre}.diffusion.diffusion_time"], _MIN_TIME)
+            diffused = evecs @ (np.exp(-evals[:, None] * t[None, :]) * (evecs_t_mass @ h))
+            parts = [h, diffused]
+            if f"{pre}.gradient_features.A_re.weight" in p:
+                gx, gy = side["grad_x"] @ diffused, side["grad_y"] @ diffused
+                re_, im_ = p[f"{pre}.gradient_features.A_re.weight"], p[f"{pre}.gradient_features.A_im.weight"]
+                # Re(conj(g) ⊙ A g) with g = gx + i gy and A = A_re + i A_im
+                b_re, b_im = gx @ re_.T - gy @ im_.T, gx @ im_.T + gy @ re_.T
+                parts.append(np.tanh(gx * b_re + gy * b_im))
+            f = np.concatenate(parts, 1)
+            layers = self._linears(f"{pre}.mlp")
+            for i, (W, bias) in enumerate(layers):
+                f = f @ W.T + bias
+                if i + 1 < len(layers):
+                    np.maximum(f, 0, out=f)
+            h = f + h
+        return h @ p["last_lin.weight"].T + p["last_lin.bias"]
+
+    def fmap(self, feat_x: np.ndarray, feat_y: np.ndarray, side_x: dict[str, Any], side_y: dict[str, Any],
+             k: int | None = None) -> np.ndarray:
+        """The regularised map ``C_xy`` ``[k, k]`` of the features (as ``FMapNet.fmaps`` with ``both=False``)."""
+        k = self.config["k"] if k is None else int(k)
+        cx, cy = ((s["evecs"][:, :k].T @ (s["mass"][:, None] * f)) for f, s in ((feat_x, side_x), (feat_y, side_y)))
+        return regularized_fmap(cx, cy, side_x["evals"][:k], side_y["evals"][:k], self.config["lam"],
+                                self.config["mask"])
+
+
+def load_frozen(name_or_path: Any) -> FrozenModel | None:
+    """The :class:`FrozenModel` of a shipped model's name or a checkpoint path (as
+    :func:`~torchfmap.load_model` takes them), or ``None`` when the checkpoint needs torch.
+
+    Raises:
+        FileNotFoundError: no such checkpoint.
+    """
+    if isinstance(name_or_path, FrozenModel):
+        return name_or_path
+    if not isinstance(name_or_path, (str, os.PathLike)):
+        return None
+    try:
+        return FrozenModel.from_checkpoint(checkpoint_path(name_or_path))
+    except UnreadableCheckpoint:
+        return None
+
+
+def network_arrays(shape: Any, config: dict[str, Any], dtype: Any = np.float32) -> dict[str, Any]:
+    """What a frozen network reads of one :class:`~torchfmap.PreparedShape`, in ``dtype``:
+    ``feat`` ``[n, C]`` (its input), ``mass`` ``[n]``, ``evals`` ``[k_eig]``, ``evecs``
+    ``[n, k_eig]``, ``grad_x``/``grad_y`` sparse CSR ``[n, n]`` (as
+    :func:`torchfmap.features.network_side`)."""
+    k_eig, kind = int(config["k_eig"]), config["input"]
+    evals, evecs, mass = (a.astype(dtype) for a in shape.basis_arrays(k_eig))
+    g = shape.gradient_arrays()
+    n = shape.n_verts
+    grad_x, grad_y = (sp.csr_matrix((g[v].astype(dtype), (g["rows"], g["cols"])), shape=(n, n))
+                      for v in ("vals_x", "vals_y"))
+    xyz = shape.verts.astype(dtype)
+    wks = shape.wks_input_arrays(int(config["n_wks"]), k_eig).astype(dtype) if "wks" in kind else None
+    feat = {"xyz": xyz, "wks": wks, "xyz+wks": None if wks is None else np.concatenate([xyz, wks], 1)}[kind]
+    return {"feat": np.ascontiguousarray(feat), "mass": mass, "evals": evals, "evecs": np.ascontiguousarray(evecs),
+            "grad_x": grad_x, "grad_y": grad_y}
