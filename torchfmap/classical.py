@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 
 __all__ = [
@@ -235,39 +236,56 @@ def regularized_fmap(coef_x: np.ndarray, coef_y: np.ndarray, evals_x: np.ndarray
     as in :func:`solve_fmap`. Runs in the inputs' precision."""
     if coef_x.shape[-1] != coef_y.shape[-1]:
         raise ValueError(f"descriptor counts differ: {coef_x.shape[-1]} on X, {coef_y.shape[-1]} on Y")
-    D = laplacian_mask(evals_x, evals_y, mask).astype(coef_x.dtype)
-    return _solve_rows(coef_x @ coef_x.T, coef_y @ coef_x.T, lam * D)
+    AAt, rhs, lamD = coef_x @ coef_x.T, coef_y @ coef_x.T, lam * laplacian_mask(evals_x, evals_y, mask).astype(coef_x.dtype)
+    # One Cholesky factorisation per row, as the torch layer does: at k = 128 in float32 a loop of
+    # them takes 25 ms where numpy's batched LU takes 93 ms.
+    C = np.empty_like(rhs)
+    diag = np.arange(AAt.shape[0])
+    try:
+        for i in range(rhs.shape[0]):
+            H = AAt.copy()
+            H[diag, diag] += lamD[i]
+            C[i] = sla.cho_solve(sla.cho_factor(H, lower=True, check_finite=False), rhs[i], check_finite=False)
+    except np.linalg.LinAlgError:  # a system not numerically positive definite: LU for all of them
+        return _solve_rows(AAt, rhs, lamD)
+    return C
 
 
 # ------------------------------------------------------------------------------------ point maps
 def nearest(query: np.ndarray, ref: np.ndarray, chunk: int = 1024) -> np.ndarray:
     """``[q]`` index of the nearest row of ``ref`` ``[r, d]`` to each row of ``query`` ``[q, d]``, exact.
 
-    The search runs in float32 (2.4× faster than float64 at 5k × 5k × 100); rows where the
-    runner-up lies within the float32 rounding bound of the best are re-ranked among the best five
-    in the inputs' precision (as :func:`torchfmap.fmap.knn`), so results are exact up to ties of
-    more than five.
+    The search runs in float32 (2.4× faster than float64 at 5k × 5k × 100). For float64 inputs,
+    rows where the runner-up lies within the float32 rounding bound of the best are re-ranked among
+    the best five in float64 (as :func:`torchfmap.fmap.knn`), so results are exact up to ties of
+    more than five; float32 inputs are ranked in float32, with nothing to re-rank in.
     """
     if query.shape[-1] != ref.shape[-1]:
         raise ValueError(f"query has dimension {query.shape[-1]} but reference has {ref.shape[-1]}")
-    q32, r32 = query.astype(np.float32), ref.astype(np.float32)
-    r_sq = np.einsum("ij,ij->i", r32, r32)
-    # Bound on float32 rounding of |r|² − 2 q·r, a sum of d + 1 products, for any r within reach
-    # of the best: |r| ≤ |q| + |q − r_best| (Higham's γ_n).
-    gamma = (query.shape[-1] + 2) * np.finfo(np.float32).eps / 2
-    q_norm = np.linalg.norm(query, axis=1)
-    n_cand = min(4, ref.shape[0] - 1)
+    d = query.shape[-1]
+    # |r|² − 2 q·r as one product of [q, 1] and [−2r, |r|²]: no passes over the q × r block
+    # besides the product (multi-threaded) and the argmin.
+    r32 = ref.astype(np.float32)
+    q_aug = np.empty((query.shape[0], d + 1), dtype=np.float32)
+    q_aug[:, :d], q_aug[:, d] = query, 1.0
+    r_aug = np.empty((ref.shape[0], d + 1), dtype=np.float32)
+    r_aug[:, :d], r_aug[:, d] = -2.0 * r32, np.einsum("ij,ij->i", r32, r32)
+    rerank = query.dtype != np.float32 or ref.dtype != np.float32
+    if rerank:
+        # Bound on float32 rounding of |r|² − 2 q·r, a sum of d + 1 products, for any r within
+        # reach of the best: |r| ≤ |q| + |q − r_best| (Higham's γ_n).
+        gamma = (d + 2) * np.finfo(np.float32).eps / 2
+        q_norm = np.linalg.norm(query, axis=1)
+        n_cand = min(4, ref.shape[0] - 1)
     out = np.empty(query.shape[0], dtype=np.int64)
     for s in range(0, query.shape[0], chunk):
-        d2 = q32[s : s + chunk] @ r32.T
-        d2 *= -2
-        d2 += r_sq
-        rows = np.arange(d2.shape[0])
+        d2 = q_aug[s : s + chunk] @ r_aug.T
         idx = d2.argmin(1)
-        best = d2[rows, idx].astype(np.float64)
-        reach = q_norm[s : s + chunk] + np.linalg.norm(query[s : s + chunk] - ref[idx], axis=1)
-        margin = 2 * gamma * (reach * reach + 2 * q_norm[s : s + chunk] * reach)
-        if n_cand > 0:
+        if rerank and n_cand > 0:
+            rows = np.arange(d2.shape[0])
+            best = d2[rows, idx].astype(np.float64)
+            reach = q_norm[s : s + chunk] + np.linalg.norm(query[s : s + chunk] - ref[idx], axis=1)
+            margin = 2 * gamma * (reach * reach + 2 * q_norm[s : s + chunk] * reach)
             d2[rows, idx] = np.inf
             unsure = np.flatnonzero(d2.min(1) - best <= margin)
             if unsure.size:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,7 @@ class FrozenModel:
     config: dict[str, Any]
     network: str
     params: dict[str, np.ndarray]
+    _plan: dict[str, Any] | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike) -> "FrozenModel":
@@ -74,46 +75,62 @@ class FrozenModel:
         return cls(path, config, network, params)
 
     def _linears(self, prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
-        """``(weight, bias)`` of the linear layers of the ``nn.Sequential`` at ``prefix``, in order
+        """``(weightᵀ, bias)`` of the linear layers of the ``nn.Sequential`` at ``prefix``, in order
         (their indices skip the activations and dropouts between them)."""
         pattern = re.compile(rf"{re.escape(prefix)}\.(\d+)\.weight$")
         idx = sorted(int(m.group(1)) for m in map(pattern.match, self.params) if m)
-        return [(self.params[f"{prefix}.{i}.weight"], self.params[f"{prefix}.{i}.bias"]) for i in idx]
+        return [(np.ascontiguousarray(self.params[f"{prefix}.{i}.weight"].T), self.params[f"{prefix}.{i}.bias"])
+                for i in idx]
+
+    def _layers(self) -> dict[str, Any]:
+        """The weights arranged for the forward once: transposed linear layers, clamped diffusion
+        times, and each block's gradient-feature map as one ``[2C, 2C]`` real matrix."""
+        if self._plan is None:
+            p = self._plan = {}
+            if self.network == "mlp":
+                p["mlp"] = self._linears("net")
+            else:
+                w = self.params
+                p["first"] = (np.ascontiguousarray(w["first_lin.weight"].T), w["first_lin.bias"])
+                p["last"] = (np.ascontiguousarray(w["last_lin.weight"].T), w["last_lin.bias"])
+                p["blocks"] = []
+                for b in range(len({k.split(".")[1] for k in w if k.startswith("blocks.")})):
+                    pre = f"blocks.{b}"
+                    grad = None
+                    if f"{pre}.gradient_features.A_re.weight" in w:
+                        # [gx, gy] @ [[A_reᵀ, A_imᵀ], [−A_imᵀ, A_reᵀ]] = [Re(A g), Im(A g)] for g = gx + i gy
+                        re_, im_ = w[f"{pre}.gradient_features.A_re.weight"].T, w[f"{pre}.gradient_features.A_im.weight"].T
+                        grad = np.block([[re_, im_], [-im_, re_]])
+                    p["blocks"].append((np.maximum(w[f"{pre}.diffusion.diffusion_time"], _MIN_TIME), grad,
+                                        self._linears(f"{pre}.mlp")))
+        return self._plan
 
     def features(self, side: dict[str, Any]) -> np.ndarray:
-        """Per-vertex features ``[n, out_channels]`` float32 of one side (:func:`network_arrays`)."""
-        x = side["feat"]
+        """Per-vertex features ``[n, out_channels]`` of one side (:func:`network_arrays`), in its dtype."""
+        plan = self._layers()
         if self.network == "mlp":
-            layers = self._linears("net")
-            for i, (W, b) in enumerate(layers):
-                x = x @ W.T + b
-                if i + 1 < len(layers):
-                    np.maximum(x, 0, out=x)
-            return x
-        p = self.params
+            return _mlp(side["feat"], plan["mlp"])
         evals, evecs, mass = side["evals"], side["evecs"], side["mass"]
+        n = evecs.shape[0]
         evecs_t_mass = np.ascontiguousarray((evecs * mass[:, None]).T)  # Φᵀ M, once for all blocks
-        h = x @ p["first_lin.weight"].T + p["first_lin.bias"]
-        n_blocks = len({k.split(".")[1] for k in p if k.startswith("blocks.")})
-        for b in range(n_blocks):
-            pre = f"blocks.{b}"
-            t = np.maximum(p[f"{pre}.diffusion.diffusion_time"], _MIN_TIME)
+        W, b = plan["first"]
+        h = side["feat"] @ W + b
+        for t, grad, mlp in plan["blocks"]:
             diffused = evecs @ (np.exp(-evals[:, None] * t[None, :]) * (evecs_t_mass @ h))
             parts = [h, diffused]
-            if f"{pre}.gradient_features.A_re.weight" in p:
-                gx, gy = side["grad_x"] @ diffused, side["grad_y"] @ diffused
-                re_, im_ = p[f"{pre}.gradient_features.A_re.weight"], p[f"{pre}.gradient_features.A_im.weight"]
-                # Re(conj(g) ⊙ A g) with g = gx + i gy and A = A_re + i A_im
-                b_re, b_im = gx @ re_.T - gy @ im_.T, gx @ im_.T + gy @ re_.T
-                parts.append(np.tanh(gx * b_re + gy * b_im))
-            f = np.concatenate(parts, 1)
-            layers = self._linears(f"{pre}.mlp")
-            for i, (W, bias) in enumerate(layers):
-                f = f @ W.T + bias
-                if i + 1 < len(layers):
-                    np.maximum(f, 0, out=f)
-            h = f + h
-        return h @ p["last_lin.weight"].T + p["last_lin.bias"]
+            if grad is not None:
+                g = side["grad"] @ diffused  # [2n, C]: the x components, then the y components
+                gx, gy = g[:n], g[n:]
+                ab = np.concatenate([gx, gy], 1) @ grad
+                C = h.shape[1]
+                re_, im_ = ab[:, :C], ab[:, C:]
+                re_ *= gx
+                im_ *= gy
+                re_ += im_
+                parts.append(np.tanh(re_, out=re_))
+            h = _mlp(np.concatenate(parts, 1), mlp) + h
+        W, b = plan["last"]
+        return h @ W + b
 
     def fmap(self, feat_x: np.ndarray, feat_y: np.ndarray, side_x: dict[str, Any], side_y: dict[str, Any],
              k: int | None = None) -> np.ndarray:
@@ -144,16 +161,28 @@ def load_frozen(name_or_path: Any) -> FrozenModel | None:
 def network_arrays(shape: Any, config: dict[str, Any], dtype: Any = np.float32) -> dict[str, Any]:
     """What a frozen network reads of one :class:`~torchfmap.PreparedShape`, in ``dtype``:
     ``feat`` ``[n, C]`` (its input), ``mass`` ``[n]``, ``evals`` ``[k_eig]``, ``evecs``
-    ``[n, k_eig]``, ``grad_x``/``grad_y`` sparse CSR ``[n, n]`` (as
-    :func:`torchfmap.features.network_side`)."""
+    ``[n, k_eig]``, ``grad`` sparse CSR ``[2n, n]``: the operators ``gradX`` then ``gradY`` of
+    :func:`torchfmap.features.network_side`, stacked."""
     k_eig, kind = int(config["k_eig"]), config["input"]
     evals, evecs, mass = (a.astype(dtype) for a in shape.basis_arrays(k_eig))
     g = shape.gradient_arrays()
     n = shape.n_verts
-    grad_x, grad_y = (sp.csr_matrix((g[v].astype(dtype), (g["rows"], g["cols"])), shape=(n, n))
-                      for v in ("vals_x", "vals_y"))
+    # the x and y gradient operators stacked, [2n, n]: one sparse product a block
+    grad = sp.csr_matrix((np.concatenate([g["vals_x"], g["vals_y"]]).astype(dtype),
+                          (np.concatenate([g["rows"], g["rows"] + n]), np.concatenate([g["cols"], g["cols"]]))),
+                         shape=(2 * n, n))
     xyz = shape.verts.astype(dtype)
     wks = shape.wks_input_arrays(int(config["n_wks"]), k_eig).astype(dtype) if "wks" in kind else None
     feat = {"xyz": xyz, "wks": wks, "xyz+wks": None if wks is None else np.concatenate([xyz, wks], 1)}[kind]
     return {"feat": np.ascontiguousarray(feat), "mass": mass, "evals": evals, "evecs": np.ascontiguousarray(evecs),
-            "grad_x": grad_x, "grad_y": grad_y}
+            "grad": grad}
+
+
+def _mlp(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Linear layers ``(weightᵀ, bias)`` with a ReLU between each two."""
+    for i, (W, b) in enumerate(layers):
+        x = x @ W
+        x += b
+        if i + 1 < len(layers):
+            np.maximum(x, 0, out=x)
+    return x
