@@ -122,3 +122,21 @@ def test_model_match_on_the_command_line_does_not_import_torch(tmp_path):
     assert proc.stdout.strip().splitlines()[-1] == "False 0", proc.stdout + proc.stderr
     assert np.load(tmp_path / "C.npy").shape == (200, 200)
     assert len(np.loadtxt(tmp_path / "m.txt", dtype=np.int64)) == 642
+
+
+def test_point_clouds_are_read_through_the_laplacian_the_model_was_trained_on(tmp_path):
+    """A model trained with a 12-neighbour point-cloud Laplacian (``cloud_neighbors``) gets point
+    clouds prepared that way, whether given as files, shapes or prepared with the default; meshes
+    are unaffected, and the count is part of a point cloud's cache key."""
+    _random_model(tmp_path / "m.ckpt", shapes="pointcloud", cloud_neighbors=12)
+    clouds = [Shape(_blob(b).verts, None) for b in (0.0, 0.2)]
+    default, twelve = (tfm.PreparedShape(clouds[0], cache=False, cloud_neighbors=n) for n in (None, 12))
+    assert default.cloud_neighbors == 30 and default.key != twelve.key
+    assert not np.allclose(default.operators()[1], twelve.operators()[1])
+    mesh = tfm.PreparedShape(_blob(), cache=False)
+    assert mesh.with_cloud_neighbors(12) is mesh and twelve.with_cloud_neighbors(12) is twelve
+    assert mesh.key == tfm.PreparedShape(_blob(), cache=False, cloud_neighbors=12).key
+    expected = tfm.match(*(tfm.PreparedShape(c, cache=False, cloud_neighbors=12) for c in clouds), tmp_path / "m.ckpt",
+                         k_final=24).p2p_s2t
+    for given in (clouds, [tfm.PreparedShape(c, cache=False) for c in clouds]):
+        assert np.array_equal(tfm.match(*given, tmp_path / "m.ckpt", k_final=24, cache=False).p2p_s2t, expected)

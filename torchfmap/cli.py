@@ -66,7 +66,22 @@ def _fmt_s(seconds: float) -> str:
     return f"{seconds:.2f} s" if seconds < 100 else f"{seconds / 60:.1f} min"
 
 
-def _prepared_pair(source: str, target: str, cache: bool = True, partial: bool = False):
+def _cloud_neighbors(model: str | None) -> int | None:
+    """The point-cloud Laplacian's neighbours that ``--model`` was trained with (``None``: no
+    model, or a checkpoint only torch reads), read without torch: point clouds are prepared with
+    it before their bases are solved in the background."""
+    if model is None:
+        return None
+    from .checkpoints import UnreadableCheckpoint, checkpoint_path, read_checkpoint
+
+    try:
+        return (read_checkpoint(checkpoint_path(model)).get("hyper_parameters") or {}).get("cloud_neighbors")
+    except (UnreadableCheckpoint, FileNotFoundError):
+        return None  # the matcher reads the model, and says what is wrong with it
+
+
+def _prepared_pair(source: str, target: str, cache: bool = True, partial: bool = False,
+                   cloud_neighbors: int | None = None):
     """Load and prepare two shapes that must share a file format (the suffix decides); with
     ``partial``, the source at the target's scale (a part keeps its area fraction)."""
     from .prepared import PreparedShape
@@ -80,8 +95,9 @@ def _prepared_pair(source: str, target: str, cache: bool = True, partial: bool =
             f"source and target have different file formats ({source}: '{s_suf or 'none'}', "
             f"{target}: '{t_suf or 'none'}'); convert one so both use the same format"
         )
-    full = PreparedShape.load(target, cache=cache)
-    return PreparedShape.load(source, cache=cache, scale=full.scale if partial else None), full
+    full = PreparedShape.load(target, cache=cache, cloud_neighbors=cloud_neighbors)
+    return PreparedShape.load(source, cache=cache, scale=full.scale if partial else None,
+                              cloud_neighbors=cloud_neighbors), full
 
 
 def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.ndarray:
@@ -518,7 +534,8 @@ def cmd_match(args: argparse.Namespace) -> int:
     if args.source is None or args.target is None:
         raise CLIError("match needs SOURCE and TARGET, or --pairs FILE")
     t_all = time.perf_counter()
-    source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache, partial=bool(args.partial))
+    source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache, partial=bool(args.partial),
+                                    cloud_neighbors=_cloud_neighbors(args.model))
     landmarks = None
     if args.landmarks is not None:
         from .prepared import landmark_vertices
@@ -605,8 +622,9 @@ def _match_pairs(args: argparse.Namespace) -> int:
             raise CLIError(f"pairs '{names[name]}' and '{a} {b}' would both write {out_dir / name}")
     t_all = time.perf_counter()
     prepared: dict[str, PreparedShape] = {}
+    cloud_neighbors = _cloud_neighbors(args.model)
     for path in dict.fromkeys(p for pr in pair_list for p in pr):
-        prepared[path] = PreparedShape.load(path, cache=not args.no_cache)
+        prepared[path] = PreparedShape.load(path, cache=not args.no_cache, cloud_neighbors=cloud_neighbors)
     print(f"{len(pair_list)} pairs of {len(prepared)} shapes from {args.pairs} -> {out_dir}/")
     # The first four shapes the pairs name: what the background children solve while torch loads
     # (the others are solved as the batch reaches them, under its progress bar).

@@ -25,6 +25,7 @@ import scipy.sparse as sp
 
 from .checkpoints import UnreadableCheckpoint, checkpoint_path, read_checkpoint
 from .classical import regularized_fmap
+from .operators import CLOUD_NEIGHBORS
 
 __all__ = ["FrozenModel", "load_frozen", "network_arrays"]
 
@@ -40,7 +41,7 @@ class FrozenModel:
     Attributes:
         path: the checkpoint it was read from (:func:`~torchfmap.load_model` reads it for torch).
         config: as ``FMapNet.config`` (``input``, ``n_wks``, ``k_eig``, ``k``, ``lam``, ``mask``,
-            ``up_axis``, ``shapes``, ...).
+            ``up_axis``, ``shapes``, ``cloud_neighbors``, ...).
         network: ``"diffusionnet"`` or ``"mlp"``.
         params: the feature network's weights (float32 as trained), named as in the checkpoint
             less ``net.``.
@@ -71,7 +72,8 @@ class FrozenModel:
         # FMapNet's defaults for what older checkpoints leave out
         config = dict(input=hp.get("input", "xyz"), n_wks=int(hp.get("n_wks", 128)), k_eig=int(hp.get("k_eig", 128)),
                       k=int(hp.get("k", 50)), lam=float(hp.get("lam", 1e-3)), mask=hp.get("mask", "resolvent"),
-                      tau=float(hp.get("tau", 0.07)), up_axis=hp.get("up_axis", "z"), shapes=hp.get("shapes", "mesh"))
+                      tau=float(hp.get("tau", 0.07)), up_axis=hp.get("up_axis", "z"), shapes=hp.get("shapes", "mesh"),
+                      cloud_neighbors=int(hp.get("cloud_neighbors", CLOUD_NEIGHBORS)))
         return cls(path, config, network, params)
 
     def _linears(self, prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -203,11 +203,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     # X = target, Y = source: p2p_yx is then "for each source vertex, its target vertex".
     X, Y = prepare(target, cache=cache), prepare(source, cache=cache)
     tick("prepare")
-    lm = None if landmarks is None else landmark_vertices(landmarks, Y, X)
-    if model is None:
-        C, p2p, scores = _classical(X, Y, o, tick, lm)
-        res = MatchResult(p2p, C, "classical", tick.timings, scores)
-    else:
+    frozen = net = None
+    if model is not None:
         frozen = None if model_needs_torch(o) else load_frozen(model)
         if frozen is not None and frozen.config["shapes"] == "mesh" and o["refine"] == "zoomout" and (
                 X.faces is None or Y.faces is None):
@@ -217,6 +214,15 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
             from .learned import load_model
 
             net = load_model(model)
+        # point clouds read through the Laplacian the model was trained on
+        n_cloud = int(net.config.get("cloud_neighbors", X.cloud_neighbors))
+        X, Y = X.with_cloud_neighbors(n_cloud), Y.with_cloud_neighbors(n_cloud)
+        tick("model")
+    lm = None if landmarks is None else landmark_vertices(landmarks, Y, X)
+    if model is None:
+        C, p2p, scores = _classical(X, Y, o, tick, lm)
+        res = MatchResult(p2p, C, "classical", tick.timings, scores)
+    else:
         if net.config.get("shapes", "mesh") == "mesh" and X.faces is None and Y.faces is None:
             name = f" {model!r}" if isinstance(model, str) else ""
             warnings.warn(f"two point clouds with the mesh-trained model{name}: 'pretrained_pointcloud' was "

@@ -19,6 +19,11 @@ class ShapeLike(Protocol):
     verts: np.ndarray
     faces: np.ndarray | None
 
+#: Neighbours per point of the point-cloud Laplacian (Sharp & Crane 2020) unless a caller says
+#: otherwise: robust_laplacian's default. A model records the count it was trained with
+#: (``config["cloud_neighbors"]``), and point clouds are prepared with it for that model.
+CLOUD_NEIGHBORS = 30
+
 
 def _label(shape: ShapeLike) -> str:
     # Shape._label for a Shape (not imported: shape.py imports this module)
@@ -79,7 +84,7 @@ def mass_matrix(verts: np.ndarray, faces: np.ndarray, kind: str = "lumped") -> s
 
 
 def laplacian_and_mass(
-    shape: "ShapeLike", *, laplacian: str = "cotan", mass: str = "lumped", n_neighbors: int = 30
+    shape: "ShapeLike", *, laplacian: str = "cotan", mass: str = "lumped", n_neighbors: int | None = None
 ) -> tuple[sp.csr_matrix, np.ndarray | sp.csr_matrix]:
     """Stiffness ``W`` ``[n, n]`` and mass (``[n]`` lumped or ``[n, n]`` FEM) of a shape.
 
@@ -90,7 +95,7 @@ def laplacian_and_mass(
             point clouds and non-manifold meshes; needs the ``robust_laplacian`` package). Point
             clouds always use ``"robust"``.
         mass: ``"lumped"`` or ``"fem"`` (FEM only with ``laplacian="cotan"``).
-        n_neighbors: neighbourhood size of the point-cloud Laplacian.
+        n_neighbors: neighbourhood size of the point-cloud Laplacian (default :data:`CLOUD_NEIGHBORS`).
     """
     if shape.faces is None or laplacian == "robust":
         try:
@@ -103,7 +108,7 @@ def laplacian_and_mass(
         if mass != "lumped":
             raise ValueError("laplacian='robust' only provides a lumped mass")
         if shape.faces is None:
-            L, M = robust_laplacian.point_cloud_laplacian(shape.verts, n_neighbors=n_neighbors)
+            L, M = robust_laplacian.point_cloud_laplacian(shape.verts, n_neighbors=n_neighbors or CLOUD_NEIGHBORS)
         else:
             L, M = robust_laplacian.mesh_laplacian(shape.verts, shape.faces)
         return sp.csr_matrix(L), np.asarray(M.diagonal()).ravel()

@@ -27,7 +27,7 @@ import scipy.sparse as sp
 
 from .cache import cache_dir, cache_key, load_entry, save_entry
 from .eigensolver import eigsh_smallest
-from .operators import laplacian_and_mass
+from .operators import CLOUD_NEIGHBORS, laplacian_and_mass
 from .parallel import can_fork, forked, single_threaded_blas
 from .shape import Shape, ShapeWarning, clean_shape, load_shape
 
@@ -57,6 +57,9 @@ class PreparedShape:
         scale: divide by this length instead of ``√area`` (with ``normalize``): a partial shape
             prepared with its full shape's ``scale`` keeps its relative area.
         laplacian: ``"cotan"`` or ``"robust"`` (point clouds always use the robust Laplacian).
+        cloud_neighbors: for a point cloud, the neighbours per point of its Laplacian (and of the
+            area it is normalised by); default :data:`~torchfmap.operators.CLOUD_NEIGHBORS`.
+            Ignored for meshes.
         cache: read and write the disk cache; cache_dir: its directory (default :func:`~torchfmap.cache_dir`).
 
         clean: repair the shape first (:func:`~torchfmap.shape.clean_shape`: duplicate vertices
@@ -78,9 +81,14 @@ class PreparedShape:
 
     def __init__(self, shape: Shape, *, normalize: bool = True, scale: float | None = None, laplacian: str = "cotan",
                  clean: bool = True, min_component_area: float | None = None, cache: bool = True,
-                 cache_dir: str | os.PathLike | None = None) -> None:
+                 cache_dir: str | os.PathLike | None = None, cloud_neighbors: int | None = None) -> None:
         if laplacian not in ("cotan", "robust"):
             raise ValueError(f"unknown laplacian {laplacian!r} (expected 'cotan' or 'robust')")
+        self.cloud_neighbors = int(cloud_neighbors or CLOUD_NEIGHBORS)
+        if self.cloud_neighbors < 3:
+            raise ValueError(f"cloud_neighbors must be at least 3, got {cloud_neighbors}")
+        self._options = dict(normalize=normalize, scale=scale, laplacian=laplacian, clean=clean,
+                             min_component_area=min_component_area, cache=cache, cache_dir=cache_dir)
         self.original = shape
         if clean:
             cleaned = clean_shape(shape, min_component_area=min_component_area)
@@ -96,7 +104,7 @@ class PreparedShape:
             centred = work.normalized(area=False, center=True)
             # A given scale keeps relative sizes: a partial shape prepared at its full shape's scale
             # keeps its area fraction, which the partial solve reads.
-            self.scale = math.sqrt(work.area()) if scale is None else float(scale)
+            self.scale = math.sqrt(work.area(self.cloud_neighbors)) if scale is None else float(scale)
             if not (math.isfinite(self.scale) and self.scale > 0):
                 raise ValueError(f"{shape._label()}: scale must be a positive number, got {self.scale}")
             self.shape = Shape(centred.verts / self.scale, centred.faces, shape.name, shape.path)
@@ -104,10 +112,23 @@ class PreparedShape:
         else:
             self.shape, self.scale, self.center = work, 1.0, np.zeros(3)
         self.laplacian, self.cache, self.cache_dir = laplacian, cache, cache_dir
-        self.key = cache_key("shape", self.shape.verts, self.shape.faces, {"laplacian": laplacian})
+        params: dict[str, Any] = {"laplacian": laplacian}
+        if self.shape.faces is None and self.cloud_neighbors != CLOUD_NEIGHBORS:
+            params["cloud_neighbors"] = self.cloud_neighbors  # the default's keys stay those cached before
+        self.key = cache_key("shape", self.shape.verts, self.shape.faces, params)
         self._operators: tuple[sp.csr_matrix, np.ndarray] | None = None
         self._bases: dict[str, Arrays] = {}
         self._memo: dict[tuple, Any] = {}
+
+    def with_cloud_neighbors(self, n: int) -> "PreparedShape":
+        """This shape prepared with an ``n``-neighbour point-cloud Laplacian: itself if it is a mesh
+        or already has it, else the point cloud prepared again with the same options (what a model
+        trained with ``n`` neighbours reads)."""
+        if self.faces is not None or int(n) == self.cloud_neighbors:
+            return self
+        with warnings.catch_warnings():  # what the repair did was said when it was first prepared
+            warnings.simplefilter("ignore", ShapeWarning)
+            return PreparedShape(self.original, **self._options, cloud_neighbors=int(n))
 
     @classmethod
     def load(cls, path: str | os.PathLike, **kwargs: Any) -> "PreparedShape":
@@ -147,7 +168,7 @@ class PreparedShape:
     def operators(self) -> tuple[sp.csr_matrix, np.ndarray]:
         """Stiffness ``W`` ``[n, n]`` and lumped mass ``[n]`` of the normalised shape."""
         if self._operators is None:
-            self._operators = laplacian_and_mass(self.shape, laplacian=self.laplacian)
+            self._operators = laplacian_and_mass(self.shape, laplacian=self.laplacian, n_neighbors=self.cloud_neighbors)
         return self._operators
 
     def check_k(self, k: int, what: str = "k") -> None:
@@ -425,7 +446,8 @@ def landmark_vertices(landmarks: Any, source: PreparedShape, target: PreparedSha
 def _solve(shape: PreparedShape, k: int, mass: str = "lumped", potential: np.ndarray | None = None,
            workers: int | None = None) -> Arrays:
     """Solve ``k`` pairs of ``shape`` (no cache): what a forked child runs."""
-    W, M = shape.operators() if mass == "lumped" else laplacian_and_mass(shape.shape, laplacian=shape.laplacian, mass=mass)
+    W, M = shape.operators() if mass == "lumped" else laplacian_and_mass(shape.shape, laplacian=shape.laplacian, mass=mass,
+                                                                          n_neighbors=shape.cloud_neighbors)
     lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
     if potential is not None:
         # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.

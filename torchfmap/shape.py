@@ -63,10 +63,11 @@ class Shape:
             raise ShapeError(f"{self._label()}: a point cloud has no faces")
         return face_areas(self.verts, self.faces)
 
-    def area(self) -> float:
-        """Total surface area (units²); for a point cloud, the area of its robust Laplacian mass."""
+    def area(self, n_neighbors: int | None = None) -> float:
+        """Total surface area (units²); for a point cloud, the area of its robust Laplacian mass
+        (over ``n_neighbors`` neighbours, default :data:`~torchfmap.operators.CLOUD_NEIGHBORS`)."""
         if self.faces is None:
-            return float(laplacian_and_mass(self)[1].sum())
+            return float(laplacian_and_mass(self, n_neighbors=n_neighbors)[1].sum())
         return float(self.face_areas().sum())
 
     def normalized(self, *, area: bool = True, center: bool = True) -> "Shape":

@@ -38,6 +38,7 @@ from ..cache import cache_dir
 from ..data.datasets import ShapeDataset, faust_split, names_in_range
 from ..data.partial import check_part_kind, part_ground_truth, random_part
 from ..features import axis_index, batch_side, input_channels, input_features, random_rotation
+from ..operators import CLOUD_NEIGHBORS
 from ..prepared import PreparedShape
 from ..shape import load_shape
 
@@ -46,16 +47,18 @@ __all__ = ["PairDataModule", "PairDataset", "collate_pair", "prepare_shape", "sy
 
 # --------------------------------------------------------------------------------- precomputation
 def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None,
-                  full: str | None = None) -> PreparedShape:
+                  full: str | None = None, cloud_neighbors: int | None = None) -> PreparedShape:
     """Compute and cache everything training needs for the shape file ``path`` (idempotent):
     ``k_eig`` eigenpairs, the gradient operators and (if ``n_wks``) the WKS input, of the
     normalised shape (:class:`~torchfmap.prepared.PreparedShape`). ``full``: ``path`` is a part
     of this shape file, prepared at its scale and with its WKS energy grid
-    (:meth:`~torchfmap.prepared.PreparedShape.wks_input`). Returns the prepared shape."""
+    (:meth:`~torchfmap.prepared.PreparedShape.wks_input`). ``cloud_neighbors``: the point-cloud
+    Laplacian's neighbours (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        ref = None if full is None else PreparedShape(load_shape(full), cache_dir=directory)
-        shape = PreparedShape(load_shape(path), cache_dir=directory, scale=None if ref is None else ref.scale)
+        ref = None if full is None else PreparedShape(load_shape(full), cache_dir=directory, cloud_neighbors=cloud_neighbors)
+        shape = PreparedShape(load_shape(path), cache_dir=directory, scale=None if ref is None else ref.scale,
+                              cloud_neighbors=cloud_neighbors)
         shape.basis_arrays(k_eig)
         shape.gradient_arrays()
         if n_wks:
@@ -74,7 +77,7 @@ def _prepare_star(args: tuple) -> str:
 
 
 def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None,
-                 progress: bool = True, fulls: Mapping[str, str] | None = None) -> None:
+                 progress: bool = True, fulls: Mapping[str, str] | None = None, cloud_neighbors: int | None = None) -> None:
     """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1);
     ``fulls``: part path → the file of its full shape (see :func:`prepare_shape`)."""
     from tqdm.auto import tqdm
@@ -86,8 +89,10 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
     def cached(p: str) -> bool:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            ref = PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory) if p in fulls else None
-            shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale)
+            ref = (PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory, cloud_neighbors=cloud_neighbors)
+                   if p in fulls else None)
+            shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale,
+                                  cloud_neighbors=cloud_neighbors)
         return shape.in_cache(k_eig, gradients=True, wks=n_wks, reference=ref)
 
     todo = [p for p in paths if not cached(p)]
@@ -95,7 +100,7 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
         return
     desc = f"precomputing operators (k_eig={k_eig}{', wks' if n_wks else ''})"
     bar = tqdm(total=len(todo), desc=desc, disable=not progress, dynamic_ncols=True)
-    jobs = [(p, k_eig, n_wks, directory, fulls.get(p)) for p in todo]
+    jobs = [(p, k_eig, n_wks, directory, fulls.get(p), cloud_neighbors) for p in todo]
     if num_workers <= 1 or len(todo) == 1:
         for job in jobs:
             _prepare_star(job)
@@ -353,6 +358,8 @@ class PairDataModule(L.LightningDataModule):
             given in it instead of as its file (``"pointcloud"``: a model for point clouds, trained
             and validated on the Laplacian it will read). Only ``"pointcloud"``: it keeps every
             vertex, so ground truth still holds.
+        cloud_neighbors: neighbours per point of the point-cloud Laplacian, for the point clouds
+            among the shapes (recorded in the model's checkpoint, so that matching reads the same).
         partial: kinds of :data:`~torchfmap.data.partial.PARTS` (learned partial matching): every
             training shape also gives one random part of each kind listed, a kind listed twice two
             different parts (as shapes ``<name>~<kind>``, ``<name>~<kind>2``, …,
@@ -381,6 +388,7 @@ class PairDataModule(L.LightningDataModule):
         augment: Mapping[str, Any] | None = None,
         discretizations: Sequence[str] = (),
         shapes_as: str | None = None,
+        cloud_neighbors: int = CLOUD_NEIGHBORS,
         partial: Sequence[str] = (),
         full_pairs: bool = True,
         num_workers: int = 1,
@@ -405,6 +413,7 @@ class PairDataModule(L.LightningDataModule):
         if shapes_as is not None and (self.discretizations or partial):
             raise ValueError("data.shapes_as replaces every shape; it does not combine with discretizations or partial")
         self.shapes_as = shapes_as
+        self.cloud_neighbors = int(cloud_neighbors)
         self.partial = list(partial or ())
         for kind in self.partial:
             check_part_kind(kind)
@@ -470,7 +479,7 @@ class PairDataModule(L.LightningDataModule):
             for j, kind in enumerate(self.partial):
                 fulls[str(part_file(ds.files[n], kind, self._part_seed(n, j))[0])] = str(ds.files[n])
         _prepare_all(paths + list(fulls), self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None,
-                     self.progress, fulls)
+                     self.progress, fulls, self.cloud_neighbors)
 
     def _file(self, ds: ShapeDataset, name: str) -> Path:
         """The file a shape is read from: as given, or its ``shapes_as`` discretisation."""
@@ -490,12 +499,12 @@ class PairDataModule(L.LightningDataModule):
                 item = ds[name]
             else:  # its ground truth without reading the mesh it replaces
                 item = {"shape": load_shape(self._file(ds, name)), "corr": ds.corr(name)}
-            prepared[name] = PreparedShape(item["shape"])
+            prepared[name] = PreparedShape(item["shape"], cloud_neighbors=self.cloud_neighbors)
             self.store[name] = self._load(prepared[name], item["corr"])
             for j, kind in enumerate(self.partial):
                 file, kept = part_file(ds.files[name], kind, self._part_seed(name, j))
                 corr = None if item["corr"] is None else part_ground_truth(item["corr"], kept, item["shape"].n_verts)
-                part = PreparedShape(load_shape(file), scale=prepared[name].scale)
+                part = PreparedShape(load_shape(file), scale=prepared[name].scale, cloud_neighbors=self.cloud_neighbors)
                 repeat = self.partial[:j].count(kind)  # a kind listed again: another random part of it
                 key = f"{name}~{kind}" + (str(repeat + 1) if repeat else "")
                 self.store[key] = self._load(part, corr, full=prepared[name])
@@ -504,8 +513,9 @@ class PairDataModule(L.LightningDataModule):
         for name in self.train_names:
             for kind in self.discretizations:
                 variants.append(f"{name}~{kind}")
-                self.store[variants[-1]] = self._load(PreparedShape(load_shape(discretization_file(ds.files[name], kind))),
-                                                      None)
+                self.store[variants[-1]] = self._load(
+                    PreparedShape(load_shape(discretization_file(ds.files[name], kind)), cloud_neighbors=self.cloud_neighbors),
+                    None)
         self.train_names += variants
         if self.partial:
             val_parts = [p for p, n in self.parts.items() if n in set(self.val_names)]

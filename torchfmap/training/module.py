@@ -18,6 +18,7 @@ import torch
 from ..eval import GeodesicDistances, evaluate_pairs
 from ..fmap.convert import adjoint_fmap_to_pointmap
 from ..nn.fmapnet import FMapNet
+from ..operators import CLOUD_NEIGHBORS
 from ..shape import Shape
 
 __all__ = ["FMapModule"]
@@ -67,6 +68,7 @@ class FMapModule(FMapNet, L.LightningModule):
         lap_mask: str = "difference",
         w_partial_orth: float = 1.0,
         shapes: str = "mesh",
+        cloud_neighbors: int = CLOUD_NEIGHBORS,
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
@@ -74,7 +76,7 @@ class FMapModule(FMapNet, L.LightningModule):
                          out_channels=out_channels, dropout=dropout, n_layers=n_layers, k=k, lam=lam, mask=mask,
                          w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, tau=tau, n_soft=n_soft,
                          soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask,
-                         w_partial_orth=w_partial_orth, shapes=shapes)
+                         w_partial_orth=w_partial_orth, shapes=shapes, cloud_neighbors=cloud_neighbors)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0
