@@ -1,7 +1,8 @@
 # The second stage of the shipped point-cloud model (pretrained_pointcloud): the model of
 # faust_r_points.yaml (2500 steps, a 30-neighbour point-cloud Laplacian) fine-tuned for 750 steps
 # on a 15-neighbour Laplacian, which joins touching parts less often (a hand on a thigh, the legs):
-# on 38 FAUST_r test pairs as point clouds the error fell from 3.29 to 2.87 (benchmarks/RESULTS.md).
+# on 20 pairs of the training shapes as point clouds the error fell from 2.98 to 2.77, on 38 test
+# pairs from 3.29 to 2.81 (benchmarks/RESULTS.md).
 # Run faust_r_points.yaml first; its last checkpoint is this run's start. Unsupervised.
 name: faust_r_points_n15
 seed: 0
