@@ -140,3 +140,19 @@ def test_point_clouds_are_read_through_the_laplacian_the_model_was_trained_on(tm
                          k_final=24).p2p_s2t
     for given in (clouds, [tfm.PreparedShape(c, cache=False) for c in clouds]):
         assert np.array_equal(tfm.match(*given, tmp_path / "m.ckpt", k_final=24, cache=False).p2p_s2t, expected)
+
+
+def test_reader_refuses_a_tensor_that_reaches_past_its_storage(tmp_path):
+    """A tensor's size and strides come from the file: they must stay inside its storage."""
+    import zipfile
+
+    torch.save({"t": torch.arange(6, dtype=torch.float32)}, tmp_path / "ok.pt")
+    with zipfile.ZipFile(tmp_path / "ok.pt") as src, zipfile.ZipFile(tmp_path / "bad.pt", "w") as dst:
+        for item in src.infolist():
+            data = src.read(item)
+            if item.filename.endswith("data.pkl"):
+                data = data.replace(b"K\x06\x85", b"K\x60\x85")  # size (6,) -> (96,)
+            dst.writestr(item, data)
+    assert read_checkpoint(tmp_path / "ok.pt")["t"].tolist() == [0, 1, 2, 3, 4, 5]
+    with pytest.raises(UnreadableCheckpoint, match="does not fit its storage"):
+        read_checkpoint(tmp_path / "bad.pt")

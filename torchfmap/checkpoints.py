@@ -69,6 +69,11 @@ def checkpoint_path(name_or_path: str | os.PathLike) -> Path:
 
 def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple, stride: tuple, *_: Any) -> np.ndarray:
     item = storage.itemsize
+    # as_strided reads whatever memory the strides point at: check that they stay in the storage
+    if len(size) != len(stride) or offset < 0 or any(n < 0 for n in size) or any(s < 0 for s in stride) or (
+            all(n > 0 for n in size) and offset + sum((n - 1) * s for n, s in zip(size, stride)) >= storage.size):
+        raise UnreadableCheckpoint(f"a tensor of size {tuple(size)} and strides {tuple(stride)} at offset {offset} "
+                                   f"does not fit its storage of {storage.size} elements")
     view = np.lib.stride_tricks.as_strided(storage[offset:], shape=tuple(size), strides=tuple(s * item for s in stride))
     return np.array(view)  # owns its memory: the storage buffer belongs to the zip read
 
