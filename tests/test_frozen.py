@@ -156,3 +156,16 @@ def test_reader_refuses_a_tensor_that_reaches_past_its_storage(tmp_path):
     assert read_checkpoint(tmp_path / "ok.pt")["t"].tolist() == [0, 1, 2, 3, 4, 5]
     with pytest.raises(UnreadableCheckpoint, match="does not fit its storage"):
         read_checkpoint(tmp_path / "bad.pt")
+
+
+def test_a_batch_computes_a_shapes_frozen_features_once(tmp_path, monkeypatch):
+    _random_model(tmp_path / "m.ckpt")
+    shapes = [tfm.PreparedShape(_blob(b), cache=False) for b in (0.0, 0.1, 0.2)]
+    calls = []
+    original = FrozenModel.features
+    monkeypatch.setattr(FrozenModel, "features", lambda self, side: calls.append(1) or original(self, side))
+    first = tfm.match(shapes[0], shapes[1], tmp_path / "m.ckpt", k_final=24).p2p_s2t
+    for a, b in [(0, 2), (1, 2), (2, 0)]:
+        tfm.match(shapes[a], shapes[b], tmp_path / "m.ckpt", k_final=24)
+    assert len(calls) == 3  # one a shape, not two a pair
+    assert np.array_equal(tfm.match(shapes[0], shapes[1], tmp_path / "m.ckpt", k_final=24).p2p_s2t, first)

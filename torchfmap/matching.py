@@ -473,7 +473,7 @@ def _frozen(X: PreparedShape, Y: PreparedShape, model: FrozenModel, o: dict[str,
     tick("bases")
     x, y = network_arrays(X, cfg), network_arrays(Y, cfg)
     tick("operators")
-    fx, fy = model.features(x), model.features(y)
+    fx, fy = _frozen_features(model, X, x), _frozen_features(model, Y, y)
     tick("features")
     C = model.fmap(fx, fy, x, y, k)
     tick("fmap")
@@ -486,6 +486,16 @@ def _frozen(X: PreparedShape, Y: PreparedShape, model: FrozenModel, o: dict[str,
                             landmarks=None if lm is None else (lm[1], lm[0]))
         tick("refine")
     return MatchResult(p2p, C, "model", tick.timings)
+
+
+def _frozen_features(model: FrozenModel, shape: PreparedShape, side: dict[str, Any]) -> np.ndarray:
+    """The frozen network's features of ``shape``, kept with the prepared shape: they do not depend
+    on the pair, so a batch (``match --pairs``) computes them once a shape."""
+    stat = os.stat(model.path)  # the weights are the file's: a rewritten checkpoint is read anew
+    key = ("frozen features", str(model.path), stat.st_mtime_ns, stat.st_size)
+    if key not in shape._memo:
+        shape._memo[key] = model.features(side)
+    return shape._memo[key]
 
 
 def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[str, Any], tick: StageTimer,
