@@ -28,7 +28,7 @@ _EXPORTS = {
     "hks": "descriptors", "wks": "descriptors", "landmark_hks": "descriptors", "landmark_wks": "descriptors",
     "spectral_descriptors": "descriptors",
     "match": "matching", "MatchResult": "matching", "match_shapes": "matching", "match_with_model": "matching",
-    "load_model": "learned",
+    "load_model": "learned", "load_frozen": "frozen", "FrozenModel": "frozen",
     "transfer": "transfers", "push_forward": "transfers", "write_viewer": "viewer",
     "match_collection": "collection", "CollectionResult": "collection",
     "GeodesicDistances": "eval", "geodesic_error": "eval", "evaluate_pairs": "eval",
