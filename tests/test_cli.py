@@ -4,6 +4,7 @@ from __future__ import annotations
 import subprocess
 import shutil
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -228,10 +229,16 @@ def test_model_options_reach_the_matcher(pair_files, tmp_path, capsys, monkeypat
 
     monkeypatch.setattr(torchfmap.matching, "match", fake_match)
     monkeypatch.setattr(torchfmap.learned, "load_model", lambda name: f"loaded {name}")
-    monkeypatch.setattr(torchfmap.frozen, "load_frozen", lambda name: f"frozen {name}")
+    frozen = {}
+
+    def fake_frozen(name):
+        return frozen.setdefault(name, types.SimpleNamespace(name=f"frozen {name}", config={"cloud_neighbors": 30}))
+
+    monkeypatch.setattr(torchfmap.frozen, "load_frozen", fake_frozen)
     out = tmp_path / "m.txt"
     assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model"]) == 0
-    assert seen == {"model": "frozen my-model", "cache": True}  # the model's size decides ZoomOut's
+    assert seen == {"model": frozen["my-model"], "cache": True}  # the model's size decides ZoomOut's
+    assert seen["model"].name == "frozen my-model"
     assert main(["match", str(src), str(tgt), "-o", str(out), "--model", "my-model", "--finetune-steps", "3"]) == 0
     assert seen == {"model": "loaded my-model", "finetune_steps": 3, "cache": True}
     monkeypatch.setattr(torchfmap.frozen, "load_frozen", lambda name: None)  # a checkpoint only torch can read

@@ -66,18 +66,24 @@ def _fmt_s(seconds: float) -> str:
     return f"{seconds:.2f} s" if seconds < 100 else f"{seconds / 60:.1f} min"
 
 
-def _cloud_neighbors(model: str | None) -> int | None:
-    """The point-cloud Laplacian's neighbours that ``--model`` was trained with (``None``: no
-    model, or a checkpoint only torch reads), read without torch: point clouds are prepared with
-    it before their bases are solved in the background."""
+def _read_frozen(model: str | None) -> Any:
+    """``--model`` read without torch (:func:`torchfmap.frozen.load_frozen`), once for the command:
+    point clouds are prepared with its Laplacian's neighbour count before their bases are solved in
+    the background, and :func:`_matcher` runs it. ``None``: no model, or a checkpoint only torch
+    reads, or none at all (the matcher then reads it and says what is wrong)."""
     if model is None:
         return None
-    from .checkpoints import UnreadableCheckpoint, checkpoint_path, read_checkpoint
+    from .frozen import load_frozen
 
     try:
-        return (read_checkpoint(checkpoint_path(model)).get("hyper_parameters") or {}).get("cloud_neighbors")
-    except (UnreadableCheckpoint, FileNotFoundError):
-        return None  # the matcher reads the model, and says what is wrong with it
+        return load_frozen(model)
+    except FileNotFoundError:
+        return None
+
+
+def _cloud_neighbors(frozen: Any) -> int | None:
+    """The neighbour count point clouds are prepared with for the model read by :func:`_read_frozen`."""
+    return None if frozen is None else frozen.config["cloud_neighbors"]
 
 
 def _prepared_pair(source: str, target: str, cache: bool = True, partial: bool = False,
@@ -494,12 +500,13 @@ def _zoomout_samples(args: argparse.Namespace) -> int | None:
     return opts["zoomout_samples"] if opts["refine"] == "zoomout" else None
 
 
-def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
+def _matcher(args: argparse.Namespace, shapes: Sequence, frozen: Any = None) -> Any:
     """``torchfmap.match`` with this command's options, imported while the bases (and ZoomOut's
     samples, a model's gradient operators) of ``shapes`` are computed in forked processes. The
-    classical path never imports torch, nor a model frozen into numpy (:mod:`torchfmap.frozen`);
-    a model whose options need torch imports it there (torch takes about as long to load as two
-    bases to solve)."""
+    classical path never imports torch, nor a model frozen into numpy (:mod:`torchfmap.frozen`;
+    ``frozen``: the one the caller read by :func:`_read_frozen`, else it is read here); a model
+    whose options need torch imports it there (torch takes about as long to load as two bases to
+    solve)."""
     from .prepared import bases_in_background
 
     k = _basis_size(args)
@@ -509,10 +516,8 @@ def _matcher(args: argparse.Namespace, shapes: Sequence) -> Any:
 
         model = None
         if args.model is not None:
-            from .frozen import load_frozen
-
             if not kwargs.get("partial") and not model_needs_torch(resolve_options(True, kwargs)):
-                model = load_frozen(args.model)
+                model = frozen if frozen is not None else _read_frozen(args.model)
             if model is None:
                 from .learned import load_model
 
@@ -534,8 +539,9 @@ def cmd_match(args: argparse.Namespace) -> int:
     if args.source is None or args.target is None:
         raise CLIError("match needs SOURCE and TARGET, or --pairs FILE")
     t_all = time.perf_counter()
+    frozen = _read_frozen(args.model)
     source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache, partial=bool(args.partial),
-                                    cloud_neighbors=_cloud_neighbors(args.model))
+                                    cloud_neighbors=_cloud_neighbors(frozen))
     landmarks = None
     if args.landmarks is not None:
         from .prepared import landmark_vertices
@@ -552,7 +558,7 @@ def cmd_match(args: argparse.Namespace) -> int:
     if landmarks is not None:
         print(f"landmarks {args.landmarks}: {landmarks.shape[0]} pairs")
     t0 = time.perf_counter()
-    run = _matcher(args, (source, target))
+    run = _matcher(args, (source, target), frozen)
     t_import = time.perf_counter() - t0
     res = run(source, target, **({} if landmarks is None else {"landmarks": landmarks}))
     if res.membership is not None:
@@ -622,13 +628,14 @@ def _match_pairs(args: argparse.Namespace) -> int:
             raise CLIError(f"pairs '{names[name]}' and '{a} {b}' would both write {out_dir / name}")
     t_all = time.perf_counter()
     prepared: dict[str, PreparedShape] = {}
-    cloud_neighbors = _cloud_neighbors(args.model)
+    frozen = _read_frozen(args.model)
+    cloud_neighbors = _cloud_neighbors(frozen)
     for path in dict.fromkeys(p for pr in pair_list for p in pr):
         prepared[path] = PreparedShape.load(path, cache=not args.no_cache, cloud_neighbors=cloud_neighbors)
     print(f"{len(pair_list)} pairs of {len(prepared)} shapes from {args.pairs} -> {out_dir}/")
     # The first four shapes the pairs name: what the background children solve while torch loads
     # (the others are solved as the batch reaches them, under its progress bar).
-    run = _matcher(args, list(prepared.values())[:4])
+    run = _matcher(args, list(prepared.values())[:4], frozen)
     out_dir.mkdir(parents=True, exist_ok=True)
     methods: dict[str, int] = defaultdict(int)
     with tqdm(pair_list, unit="pair", desc="match", file=sys.stderr, dynamic_ncols=True) as bar:
