@@ -912,7 +912,9 @@ def cmd_transfer(args: argparse.Namespace) -> int:
                        "text file")
     if args.uv is not None and mesh_out and out.suffix.lower() != ".obj":
         raise CLIError(f"{out}: texture coordinates are written to an .obj mesh (or a text file)")
-    T, S = _prepared_pair(args.target, args.source, cache=not args.no_cache, partial=bool(args.partial))
+    frozen = _read_frozen(args.model)
+    T, S = _prepared_pair(args.target, args.source, cache=not args.no_cache, partial=bool(args.partial),
+                          cloud_neighbors=_cloud_neighbors(frozen))
     n_s = S.n_original
     kind = "labels" if args.labels else "function" if args.function else "colors" if args.colors is not None else "uv"
     if args.labels:
@@ -935,7 +937,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     else:
         # The match runs TARGET -> SOURCE: its point map and functional map are the ones a transfer reads.
         extra = {} if args.landmarks is None else {"landmarks": read_landmarks_file(args.landmarks)[:, ::-1]}
-        run = _matcher(args, [T, S])
+        run = _matcher(args, [T, S], frozen)
         t_match = time.perf_counter()
         result = run(T, S, **extra)
         p2p, how = None, f"map computed ({result.method}, {_fmt_s(time.perf_counter() - t_match)})"
