@@ -206,8 +206,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     frozen = net = None
     if model is not None:
         frozen = None if model_needs_torch(o) else load_frozen(model)
-        if frozen is not None and frozen.config["shapes"] == "mesh" and o["refine"] == "zoomout" and (
-                X.faces is None or Y.faces is None):
+        if frozen is not None and _repairs_point_clouds(frozen.config, o["refine"] == "zoomout", X, Y):
             frozen = None  # the geodesic repair of a mesh model's maps on point clouds runs on torch
         net = frozen
         if net is None:
@@ -447,6 +446,12 @@ def model_needs_torch(o: dict[str, Any]) -> bool:
     return bool(o["finetune_steps"] > 0 or int(o["rotations"]) > 1 or o["prealign"] or o["with_classical"])
 
 
+def _repairs_point_clouds(cfg: dict[str, Any], zoomout: bool, X: PreparedShape, Y: PreparedShape) -> bool:
+    """Whether a model's maps after ZoomOut also compete geodesically trilaterated: a mesh-trained
+    model (``cfg["shapes"]``) with a point cloud on either side."""
+    return zoomout and (X.faces is None or Y.faces is None) and cfg.get("shapes", "mesh") == "mesh"
+
+
 def _model_sizes(cfg: dict[str, Any], o: dict[str, Any]) -> tuple[int, int, int | None]:
     """``(k, k_eig, zoom)``: the network's map size, its eigenpairs, and ZoomOut's size (``None``: no ZoomOut)."""
     k, k_eig = int(cfg["k"] if o["k"] is None else o["k"]), int(cfg["k_eig"])
@@ -571,7 +576,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
         refined = [(c, adjoint_fmap_to_pointmap(c, phi_x, phi_y)) for c in candidates]
         p2ps = [p for _, p in refined]
-    if zoom is not None and (X.faces is None or Y.faces is None) and cfg.get("shapes", "mesh") == "mesh":
+    if _repairs_point_clouds(cfg, zoom is not None, X, Y):
         # On a point cloud the mesh-trained features misplace whole regions (the point-cloud
         # Laplacian is not the one they were trained on); geodesic trilateration moves them back
         # and ZoomOut smooths what it leaves coarse (FAUST_r point clouds: benchmarks/RESULTS.md).
