@@ -15,6 +15,8 @@ LANDMARK_K_INIT = 20
 #: Bases the classical path can solve and refine in (:mod:`torchfmap.bases`; the Hamiltonian and the
 #: localized harmonics need a region on each shape, so they are reached from Python only).
 MATCH_BASES = ("laplacian", "cmh", "cmm")
+#: What a descriptor network can read (:func:`torchfmap.features.network_side`).
+INPUTS = ("xyz", "wks", "xyz+wks")
 #: Options of the learned path and their defaults (``k``: the model's; ``up_axis``: the model's).
 MODEL_DEFAULTS = dict(k=None, finetune_steps=0, finetune_lr=None, rotations=1, up_axis=None, prealign=False,
                       with_classical=False)

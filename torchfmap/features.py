@@ -11,12 +11,12 @@ from typing import Any
 
 import torch
 
+from .defaults import INPUTS
 from .prepared import PreparedShape
 
 __all__ = ["INPUTS", "input_channels", "input_features", "network_side", "batch_side", "axis_index",
            "axis_rotation", "random_rotation", "rotate_input", "turn_input"]
 
-INPUTS = ("xyz", "wks", "xyz+wks")
 BATCHED = ("feat", "verts", "mass", "evals", "evecs")  # dense per-shape tensors that get a batch dim of 1
 _AXES = {"x": 0, "y": 1, "z": 2}
 

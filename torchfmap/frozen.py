@@ -25,13 +25,13 @@ import scipy.sparse as sp
 
 from .checkpoints import UnreadableCheckpoint, checkpoint_path, read_checkpoint
 from .classical import regularized_fmap
+from .defaults import INPUTS
 from .operators import CLOUD_NEIGHBORS
 
 __all__ = ["FrozenModel", "load_frozen", "network_arrays"]
 
 #: ``LearnedTimeDiffusion``'s floor on the diffusion times (applied at each torch forward).
 _MIN_TIME = 1e-8
-_INPUTS = ("xyz", "wks", "xyz+wks")
 
 
 @dataclass
@@ -66,7 +66,7 @@ class FrozenModel:
         hp = dict(ckpt.get("hyper_parameters") or {})
         network = hp.get("network", "diffusionnet")
         network = "mlp" if network == "pointmlp" else network
-        if network not in ("diffusionnet", "mlp") or hp.get("input", "xyz") not in _INPUTS:
+        if network not in ("diffusionnet", "mlp") or hp.get("input", "xyz") not in INPUTS:
             raise UnreadableCheckpoint(f"{path}: network {network!r} with input {hp.get('input')!r} runs on torch only")
         params = {k[len("net."):]: np.asarray(v) for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
         # FMapNet's defaults for what older checkpoints leave out
