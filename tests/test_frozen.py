@@ -56,7 +56,8 @@ def test_reader_gives_what_torch_load_gives(path):
 def test_reader_keeps_views_dtypes_and_shared_storage(tmp_path):
     base = torch.arange(24, dtype=torch.float64).reshape(4, 6)
     obj = {"t": base.T, "row": base[2], "i": torch.tensor([3, -1], dtype=torch.int64), "b": torch.tensor([True, False]),
-           "h": torch.ones(2, dtype=torch.float16), "n": {"x": 1.5, "s": "a", "l": [1, (2, 3)]}, "size": torch.Size([2, 3])}
+           "h": torch.ones(2, dtype=torch.float16), "n": {"x": 1.5, "s": "a", "l": [1, (2, 3)]},
+           "size": torch.Size([2, 3])}
     torch.save(obj, tmp_path / "o.pt")
     got = read_checkpoint(tmp_path / "o.pt")
     assert np.array_equal(got["t"], base.T.numpy()) and np.array_equal(got["row"], base[2].numpy())
@@ -65,7 +66,8 @@ def test_reader_keeps_views_dtypes_and_shared_storage(tmp_path):
 
 
 def test_reader_refuses_what_only_torch_can_read(tmp_path):
-    torch.save({"state_dict": {}, "opt": torch.optim.SGD([torch.nn.Parameter(torch.ones(1))], lr=0.1)}, tmp_path / "a.pt")
+    optimiser = torch.optim.SGD([torch.nn.Parameter(torch.ones(1))], lr=0.1)
+    torch.save({"state_dict": {}, "opt": optimiser}, tmp_path / "a.pt")
     with pytest.raises(UnreadableCheckpoint, match="torch.optim"):
         read_checkpoint(tmp_path / "a.pt")
     (tmp_path / "b.ckpt").write_bytes(b"not a zip")

@@ -127,7 +127,8 @@ def test_checkpoints_say_what_the_model_was_trained_on(tmp_cache, tmp_path):
     run = fit(smoke_config("trainer.max_steps=2", "data.shapes_as=pointcloud", "data.cloud_neighbors=12"),
               out=tmp_path / "pc", quiet=True)
     assert load_model(run["last_ckpt"]).config["shapes"] == "pointcloud"
-    assert load_model(run["last_ckpt"]).config["cloud_neighbors"] == load_frozen(run["last_ckpt"]).config["cloud_neighbors"] == 12
+    assert load_model(run["last_ckpt"]).config["cloud_neighbors"] == 12
+    assert load_frozen(run["last_ckpt"]).config["cloud_neighbors"] == 12
     assert FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8).config["shapes"] == "mesh"
     with pytest.raises(ValueError, match="unknown shapes 'points'"):
         FMapModule(k_eig=24, k=8, shapes="points")

@@ -23,8 +23,8 @@ import scipy.sparse as sp
 
 __all__ = [
     "spectral_descriptor_arrays", "landmark_wks_arrays", "laplacian_mask", "commutativity_operators",
-    "orientation_operators", "solve_fmap", "regularized_fmap", "nearest", "adjoint_pointmap", "pointmap", "pointmap_to_fmap",
-    "zoomout", "zoomout_iterations", "icp_refine", "orthogonality_error", "select",
+    "orientation_operators", "solve_fmap", "regularized_fmap", "nearest", "adjoint_pointmap", "pointmap",
+    "pointmap_to_fmap", "zoomout", "zoomout_iterations", "icp_refine", "orthogonality_error", "select",
 ]
 
 #: Landmarks: wave-kernel energies per landmark descriptor, and the (relative) weight of the
@@ -236,7 +236,8 @@ def regularized_fmap(coef_x: np.ndarray, coef_y: np.ndarray, evals_x: np.ndarray
     as in :func:`solve_fmap`. Runs in the inputs' precision."""
     if coef_x.shape[-1] != coef_y.shape[-1]:
         raise ValueError(f"descriptor counts differ: {coef_x.shape[-1]} on X, {coef_y.shape[-1]} on Y")
-    AAt, rhs, lamD = coef_x @ coef_x.T, coef_y @ coef_x.T, lam * laplacian_mask(evals_x, evals_y, mask).astype(coef_x.dtype)
+    AAt, rhs = coef_x @ coef_x.T, coef_y @ coef_x.T
+    lamD = lam * laplacian_mask(evals_x, evals_y, mask).astype(coef_x.dtype)
     # One Cholesky factorisation per row, as the torch layer does: at k = 128 in float32 a loop of
     # them takes 25 ms where numpy's batched LU takes 93 ms.
     C = np.empty_like(rhs)

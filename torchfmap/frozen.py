@@ -101,7 +101,8 @@ class FrozenModel:
                     grad = None
                     if f"{pre}.gradient_features.A_re.weight" in w:
                         # [gx, gy] @ [[A_reᵀ, A_imᵀ], [−A_imᵀ, A_reᵀ]] = [Re(A g), Im(A g)] for g = gx + i gy
-                        re_, im_ = w[f"{pre}.gradient_features.A_re.weight"].T, w[f"{pre}.gradient_features.A_im.weight"].T
+                        re_ = w[f"{pre}.gradient_features.A_re.weight"].T
+                        im_ = w[f"{pre}.gradient_features.A_im.weight"].T
                         grad = np.block([[re_, im_], [-im_, re_]])
                     p["blocks"].append((np.maximum(w[f"{pre}.diffusion.diffusion_time"], _MIN_TIME), grad,
                                         self._linears(f"{pre}.mlp")))

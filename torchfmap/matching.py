@@ -2,7 +2,7 @@
 
     import torchfmap as tfm
     res = tfm.match("a.off", "b.off")                          # classical: WKS → solve (k=20, 30) → ZoomOut →100
-    res = tfm.match("a.off", "b.off", model="pretrained")      # learned: network → regularised solve → ZoomOut (numpy)
+    res = tfm.match("a.off", "b.off", model="pretrained")      # learned (numpy): network → regularised solve → ZoomOut
     res.p2p_s2t                                                # [n_source] target vertex of each source vertex
     res.fmap_t2s                                               # C: target coefficients → source coefficients
 

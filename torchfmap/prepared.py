@@ -446,8 +446,8 @@ def landmark_vertices(landmarks: Any, source: PreparedShape, target: PreparedSha
 def _solve(shape: PreparedShape, k: int, mass: str = "lumped", potential: np.ndarray | None = None,
            workers: int | None = None) -> Arrays:
     """Solve ``k`` pairs of ``shape`` (no cache): what a forked child runs."""
-    W, M = shape.operators() if mass == "lumped" else laplacian_and_mass(shape.shape, laplacian=shape.laplacian, mass=mass,
-                                                                          n_neighbors=shape.cloud_neighbors)
+    W, M = shape.operators() if mass == "lumped" else laplacian_and_mass(
+        shape.shape, laplacian=shape.laplacian, mass=mass, n_neighbors=shape.cloud_neighbors)
     lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
     if potential is not None:
         # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.

@@ -56,7 +56,8 @@ def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | Non
     Laplacian's neighbours (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        ref = None if full is None else PreparedShape(load_shape(full), cache_dir=directory, cloud_neighbors=cloud_neighbors)
+        ref = None if full is None else PreparedShape(load_shape(full), cache_dir=directory,
+                                                      cloud_neighbors=cloud_neighbors)
         shape = PreparedShape(load_shape(path), cache_dir=directory, scale=None if ref is None else ref.scale,
                               cloud_neighbors=cloud_neighbors)
         shape.basis_arrays(k_eig)
@@ -77,7 +78,8 @@ def _prepare_star(args: tuple) -> str:
 
 
 def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None,
-                 progress: bool = True, fulls: Mapping[str, str] | None = None, cloud_neighbors: int | None = None) -> None:
+                 progress: bool = True, fulls: Mapping[str, str] | None = None,
+                 cloud_neighbors: int | None = None) -> None:
     """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1);
     ``fulls``: part path → the file of its full shape (see :func:`prepare_shape`)."""
     from tqdm.auto import tqdm
@@ -89,8 +91,8 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
     def cached(p: str) -> bool:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            ref = (PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory, cloud_neighbors=cloud_neighbors)
-                   if p in fulls else None)
+            ref = (PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory,
+                                 cloud_neighbors=cloud_neighbors) if p in fulls else None)
             shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale,
                                   cloud_neighbors=cloud_neighbors)
         return shape.in_cache(k_eig, gradients=True, wks=n_wks, reference=ref)
@@ -513,9 +515,8 @@ class PairDataModule(L.LightningDataModule):
         for name in self.train_names:
             for kind in self.discretizations:
                 variants.append(f"{name}~{kind}")
-                self.store[variants[-1]] = self._load(
-                    PreparedShape(load_shape(discretization_file(ds.files[name], kind)), cloud_neighbors=self.cloud_neighbors),
-                    None)
+                variant = load_shape(discretization_file(ds.files[name], kind))
+                self.store[variants[-1]] = self._load(PreparedShape(variant, cloud_neighbors=self.cloud_neighbors), None)
         self.train_names += variants
         if self.partial:
             val_parts = [p for p, n in self.parts.items() if n in set(self.val_names)]
