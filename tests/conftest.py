@@ -2,7 +2,8 @@
 
 No test may write into the user's cache or into ``../shared``: a fixture for the whole test run points
 ``TORCHFMAP_CACHE`` at a temporary folder before anything runs, and ``tmp_cache`` gives a test its
-own empty one.
+own empty one. The shared fixtures are package-scoped: every test lives in this one folder, so
+each is built once for the whole run.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 FAUST_DIR = REPO_ROOT.parent / "shared" / "data" / "FAUST_r"
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="package", autouse=True)
 def _isolated_cache_env(tmp_path_factory):
     """For the whole test run: any cache write (even from module-scoped fixtures) lands in a temporary folder."""
     old = os.environ.get("TORCHFMAP_CACHE")
@@ -40,7 +41,7 @@ def tmp_cache(tmp_path, monkeypatch) -> Path:
     return d
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def faust_dir() -> Path:
     """``../shared/data/FAUST_r`` relative to the repository root; skips when absent."""
     if not (FAUST_DIR / "off").is_dir():
@@ -89,21 +90,21 @@ def random_rigid(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return q, rng.normal(size=3) * 3.0
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def make_icosphere():
     return icosphere
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def make_torus():
     return torus
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def make_bumpy_sphere():
     return bumpy_sphere
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def make_rigid():
     return random_rigid
