@@ -239,7 +239,7 @@ class _Browser:
         self._r = os.fdopen(from_r, "rb", buffering=0)
         self._buf = b""
         self._id = 0
-        self.session: str | None = None
+        self.attachment: str | None = None  # the id Chrome gives our attachment to the page, sent with page commands
         self.proc: subprocess.Popen | None = None
         try:
             self.proc = subprocess.Popen(
@@ -252,7 +252,7 @@ class _Browser:
                 os.close(fd)
         try:
             target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
-            self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+            self.attachment = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
             self.send("Emulation.setDeviceMetricsOverride",
                       {"width": _WIDTH, "height": _HEIGHT, "deviceScaleFactor": 1, "mobile": False})
         except BaseException:
@@ -262,8 +262,8 @@ class _Browser:
     def send(self, method: str, params: dict | None = None) -> dict:
         self._id += 1
         msg = {"id": self._id, "method": method, "params": params or {}}
-        if self.session is not None and not method.startswith(("Target.", "Browser.")):
-            msg["sessionId"] = self.session
+        if self.attachment is not None and not method.startswith(("Target.", "Browser.")):
+            msg["sessionId"] = self.attachment
         self._w.write(json.dumps(msg).encode() + b"\0")
         while True:  # events arrive interleaved with replies; skip them
             while b"\0" not in self._buf:
