@@ -35,6 +35,27 @@ def test_normalised_once_and_reversible(make_bumpy_sphere):
     assert PreparedShape(moved, laplacian="robust").key != p.key
 
 
+def test_a_point_cloud_is_prepared_wherever_it_lies(make_bumpy_sphere):
+    """robust_laplacian's point-cloud operators change with the cloud's position (not its scale),
+    so the cloud is centred before its Laplacian is built: a moved and scaled copy gets the same
+    normalised points and operators, and the operators built once for the area are those of
+    the normalised cloud."""
+    s = make_bumpy_sphere(3)
+    cloud = Shape(s.verts, None, name="cloud")
+    moved = Shape(s.verts * 2.5 + np.array([40.0, -30.0, 5.0]), None, name="moved")
+    p, q = PreparedShape(cloud, cache=False), PreparedShape(moved, cache=False)
+    assert q.scale == pytest.approx(2.5 * p.scale, rel=1e-9)
+    assert moved.area() == pytest.approx(2.5**2 * cloud.area(), rel=1e-9)
+    np.testing.assert_allclose(q.verts, p.verts, atol=1e-12)
+    np.testing.assert_allclose(q.verts * q.scale + q.center, moved.verts, atol=1e-9)
+    W, mass = q.operators()
+    W0, mass0 = tfm.laplacian_and_mass(q.shape)
+    assert mass.sum() == pytest.approx(1.0, rel=1e-9)
+    np.testing.assert_allclose(mass, mass0, rtol=1e-9)
+    assert abs(W - W0).max() <= 1e-9 * abs(W0).max()
+    np.testing.assert_allclose(p.operators()[1], mass, rtol=1e-9)
+
+
 def test_basis_only_grows_and_the_cache_keeps_the_larger(tmp_cache, make_bumpy_sphere, solves):
     s = make_bumpy_sphere(3)
     p = PreparedShape(s)

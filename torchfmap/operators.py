@@ -96,6 +96,8 @@ def laplacian_and_mass(
             clouds always use ``"robust"``.
         mass: ``"lumped"`` or ``"fem"`` (FEM only with ``laplacian="cotan"``).
         n_neighbors: neighbourhood size of the point-cloud Laplacian (default :data:`CLOUD_NEIGHBORS`).
+
+    A point cloud's operators do not depend on where it lies (they are built on its centred points).
     """
     if shape.faces is None or laplacian == "robust":
         try:
@@ -108,7 +110,12 @@ def laplacian_and_mass(
         if mass != "lumped":
             raise ValueError("laplacian='robust' only provides a lumped mass")
         if shape.faces is None:
-            L, M = robust_laplacian.point_cloud_laplacian(shape.verts, n_neighbors=n_neighbors or CLOUD_NEIGHBORS)
+            # Built on the centred points: robust_laplacian's point-cloud operators move with the
+            # cloud's position (FAUST_r 080 moved by 0.1: 40 % of the entries, the area by 0.5 %),
+            # though not with its scale.
+            points = np.asarray(shape.verts, dtype=np.float64)
+            L, M = robust_laplacian.point_cloud_laplacian(points - points.mean(0),
+                                                          n_neighbors=n_neighbors or CLOUD_NEIGHBORS)
         else:
             L, M = robust_laplacian.mesh_laplacian(shape.verts, shape.faces)
         return sp.csr_matrix(L), np.asarray(M.diagonal()).ravel()

@@ -102,6 +102,13 @@ class PreparedShape:
             self.from_core = self.to_core
         if normalize:
             centred = work.normalized(area=False, center=True)
+            cloud_operators = None
+            if scale is None and centred.faces is None:
+                # The area comes from the cloud's Laplacian, which is the normalised cloud's up to
+                # the mass's factor scale² (robust_laplacian is scale-invariant, to 1e-14), so it is
+                # built once.
+                cloud_operators = laplacian_and_mass(centred, n_neighbors=self.cloud_neighbors)
+                scale = math.sqrt(float(cloud_operators[1].sum()))
             # A given scale keeps relative sizes: a partial shape prepared at its full shape's scale
             # keeps its area fraction, which the partial solve reads.
             self.scale = math.sqrt(work.area(self.cloud_neighbors)) if scale is None else float(scale)
@@ -110,13 +117,15 @@ class PreparedShape:
             self.shape = Shape(centred.verts / self.scale, centred.faces, shape.name, shape.path)
             self.center = (work.verts - self.shape.verts * self.scale).mean(0)
         else:
-            self.shape, self.scale, self.center = work, 1.0, np.zeros(3)
+            self.shape, self.scale, self.center, cloud_operators = work, 1.0, np.zeros(3), None
         self.laplacian, self.cache, self.cache_dir = laplacian, cache, cache_dir
         params: dict[str, Any] = {"laplacian": laplacian}
         if self.shape.faces is None and self.cloud_neighbors != CLOUD_NEIGHBORS:
             params["cloud_neighbors"] = self.cloud_neighbors  # the default's keys stay those cached before
         self.key = cache_key("shape", self.shape.verts, self.shape.faces, params)
         self._operators: tuple[sp.csr_matrix, np.ndarray] | None = None
+        if cloud_operators is not None:
+            self._operators = (cloud_operators[0], cloud_operators[1] / self.scale**2)
         self._bases: dict[str, Arrays] = {}
         self._memo: dict[tuple, Any] = {}
 
