@@ -2,6 +2,7 @@
 torch-free checkpoint reader (``torchfmap.checkpoints``)."""
 from __future__ import annotations
 
+import inspect
 import os
 import subprocess
 import sys
@@ -14,7 +15,7 @@ import trimesh
 import torchfmap as tfm
 from torchfmap.checkpoints import PRETRAINED_DIR, UnreadableCheckpoint, read_checkpoint
 from torchfmap.features import network_side
-from torchfmap.frozen import FrozenModel, load_frozen, network_arrays
+from torchfmap.frozen import CONFIG_DEFAULTS, FrozenModel, load_frozen, network_arrays
 from torchfmap.nn import FMapNet
 from torchfmap.shape import Shape, save_shape
 
@@ -171,3 +172,9 @@ def test_a_batch_computes_a_shapes_frozen_features_once(tmp_path, monkeypatch):
         tfm.match(shapes[a], shapes[b], tmp_path / "m.ckpt", k_final=24)
     assert len(calls) == 3  # one a shape, not two a pair
     assert np.array_equal(tfm.match(shapes[0], shapes[1], tmp_path / "m.ckpt", k_final=24).p2p_s2t, first)
+
+
+def test_a_checkpoint_without_hyper_parameters_gets_fmapnets_defaults():
+    """The frozen model fills what a checkpoint leaves out with ``FMapNet``'s own defaults."""
+    signature = inspect.signature(FMapNet.__init__).parameters
+    assert CONFIG_DEFAULTS == {name: signature[name].default for name in CONFIG_DEFAULTS}

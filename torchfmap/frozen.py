@@ -32,6 +32,10 @@ __all__ = ["FrozenModel", "load_frozen", "network_arrays"]
 
 #: ``LearnedTimeDiffusion``'s floor on the diffusion times (applied at each torch forward).
 _MIN_TIME = 1e-8
+#: What a frozen model reads from its checkpoint's hyper-parameters, with ``FMapNet``'s defaults for
+#: what older checkpoints leave out (a test holds the two to each other).
+CONFIG_DEFAULTS: dict[str, Any] = dict(input="xyz", n_wks=128, k_eig=128, k=50, lam=1e-3, mask="resolvent", tau=0.07,
+                                       up_axis="z", shapes="mesh", cloud_neighbors=CLOUD_NEIGHBORS)
 
 
 @dataclass
@@ -66,14 +70,10 @@ class FrozenModel:
         hp = dict(ckpt.get("hyper_parameters") or {})
         network = hp.get("network", "diffusionnet")
         network = "mlp" if network == "pointmlp" else network
-        if network not in ("diffusionnet", "mlp") or hp.get("input", "xyz") not in INPUTS:
+        if network not in ("diffusionnet", "mlp") or hp.get("input", CONFIG_DEFAULTS["input"]) not in INPUTS:
             raise UnreadableCheckpoint(f"{path}: network {network!r} with input {hp.get('input')!r} runs on torch only")
         params = {k[len("net."):]: np.asarray(v) for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
-        # FMapNet's defaults for what older checkpoints leave out
-        config = dict(input=hp.get("input", "xyz"), n_wks=int(hp.get("n_wks", 128)), k_eig=int(hp.get("k_eig", 128)),
-                      k=int(hp.get("k", 50)), lam=float(hp.get("lam", 1e-3)), mask=hp.get("mask", "resolvent"),
-                      tau=float(hp.get("tau", 0.07)), up_axis=hp.get("up_axis", "z"), shapes=hp.get("shapes", "mesh"),
-                      cloud_neighbors=int(hp.get("cloud_neighbors", CLOUD_NEIGHBORS)))
+        config = {name: type(default)(hp.get(name, default)) for name, default in CONFIG_DEFAULTS.items()}
         return cls(path, config, network, params)
 
     def _linears(self, prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
