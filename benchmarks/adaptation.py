@@ -3,10 +3,10 @@
 did not train for.
 
     python benchmarks/adaptation.py [--steps 30] [--every 47] [--limit 8] [--sets faust,pointcloud,synthetic]
-        [--model pretrained] [--out runs/bench/adaptation.jsonl] [--png docs/adaptation.png]
+        [--model pretrained] [--shapes 80-99] [--out runs/bench/adaptation.jsonl] [--png docs/adaptation.png]
 
 Sets: ``faust``: every ``--every``-th of the 380 ordered FAUST_r test pairs of 080–099 (``--limit``
-of them); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r vertices; the
+of them; ``--shapes 0-79``: of the training shapes' pairs instead); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r vertices; the
 model was trained on meshes); ``synthetic``: consecutive pairs of 12 generated bodies
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
 ``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps)`` (ZoomOut to 200 both
@@ -41,10 +41,10 @@ from torchfmap.eval import geodesic_error
 from torchfmap.shape import ShapeWarning
 
 
-def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False):
+def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, shapes: range = range(80, 100)):
     """``(set, name, source, target, corr_source, corr_target, measured_on)`` for every pair to run
-    (``measured_on``: the shape whose geodesics measure the errors)."""
-    faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in range(80, 100)])][::every][:limit]
+    (``measured_on``: the shape whose geodesics measure the errors; ``shapes``: the FAUST_r ids paired)."""
+    faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in shapes])][::every][:limit]
     for kind in [s for s in sets if s in ("faust", "pointcloud")]:
         if data is None:
             print(f"no FAUST_r at {FAUST_R}: set {kind} skipped", file=sys.stderr)
@@ -74,14 +74,19 @@ def main() -> int:
     ap.add_argument("--out", default="runs/bench/adaptation.jsonl")
     ap.add_argument("--pc-heat", action="store_true", help="measure point-cloud maps by heat geodesics on the point cloud")
     ap.add_argument("--png", default=None, help="draw the worst point-cloud pair before and after adaptation")
+    ap.add_argument("--shapes", default="80-99",
+                    help="FAUST_r ids to pair, FIRST-LAST (default the test shapes; 0-79: the training shapes, "
+                         "where a choice can be made without the test set)")
     args = ap.parse_args()
+    first, last = (int(v) for v in args.shapes.split("-"))
     warnings.simplefilter("ignore", ShapeWarning)  # the point clouds' one duplicate point is merged
     data = Path(args.data) if Path(args.data).exists() else None  # the generated set runs without it
     key = lambda r: (r["set"], r["pair"], r["steps"])  # noqa: E731
     done = load_results(args.out, key)
     model = tfm.load_model(args.model)
     with open(args.out, "a") as out:
-        for kind, name, sa, sb, ca, cb, on in cases(args.sets.split(","), data, args.every, args.limit, args.pc_heat):
+        for kind, name, sa, sb, ca, cb, on in cases(args.sets.split(","), data, args.every, args.limit, args.pc_heat,
+                                                             range(first, last + 1)):
             for steps in (0, args.steps):
                 if (kind, name, steps) in done:
                     continue

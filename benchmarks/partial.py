@@ -1,12 +1,14 @@
 """Partial matching on FAUST_r: a part of one pose matched to another pose of the same person.
 
     python benchmarks/partial.py [--pairs N] [--data DIR] [--kinds cut,holes] [--model pretrained,pretrained_partial]
-                                 [--no-baseline] [--no-reference] [--verbose]
+                                 [--no-baseline] [--no-reference] [--as-stored] [--verbose]
 
 For ``N`` pairs ``(a, b)`` of 080–099 with ``a // 10 == b // 10`` and ``a ≠ b`` (chosen
 deterministically), shape ``a`` is cut (``cut``: a plane removing 25–40 % of its area; ``holes``:
 3–6 geodesic discs removing 10–25 %, :mod:`torchfmap.data.partial`), and the part is matched to
-the whole of ``b``:
+the whole of ``b``. FAUST_r scales its meshes one by one (the areas of one person's poses run from
+0.40 to 0.69), while a part is matched in its full shape's units, so ``a`` is first scaled to
+``b``'s area (``--as-stored``: not, as the figures before 2026-12-22 were measured):
 
 - ``full pipeline``: ``torchfmap.match(part, b)``, the classical full-shape pipeline (baseline);
 - ``partial``: ``torchfmap.match(part, b, partial=True)``, as ``torchfmap match PART FULL --partial``
@@ -93,6 +95,8 @@ def main() -> None:
                     help="ground-truth rows evaluated per pair, evenly spread (0: all; exact geodesics of a bad "
                          "map cost ~70 ms a row on 5k vertices)")
     ap.add_argument("--verbose", action="store_true", help="print every pair")
+    ap.add_argument("--as-stored", action="store_true",
+                    help="cut shape a at its stored scale, not at b's area (the figures before 2026-12-22)")
     args = ap.parse_args()
     root = Path(args.data)
     if not (root / "off").is_dir():
@@ -115,6 +119,11 @@ def main() -> None:
     for kind in args.kinds.split(","):
         for p, (a, b) in enumerate(pairs):
             (sa, vts_a), (sb, vts_b) = get(a), get(b)
+            if not args.as_stored:
+                # FAUST_r's meshes are scaled one by one (one person's poses: areas 0.40 to 0.69),
+                # and a part is matched in its full shape's units (its area fraction is read):
+                # shape a is brought to b's area first, as a scan of the same person would come.
+                sa = tfm.Shape(sa.verts * np.sqrt(sb.area() / sa.area()), sa.faces, sa.name, sa.path)
             part = random_part(sa, kind, seed=1000 * p + a * 10 + b % 10)
             src, tgt = ground_truth(part.kept, vts_a, vts_b, sa.n_verts)
             if args.eval_points and src.size > args.eval_points:
