@@ -19,7 +19,8 @@ normals do (:func:`torchfmap.gradients.vertex_normals` of the points), and the s
 point-cloud Laplacian built as robust_laplacian builds it (each point's tangent-plane Delaunay
 star among its neighbours, the union of the stars' triangles, the tufted Laplacian of that
 triangle soup) with the short circuits cut using the mesh (an oracle: what a perfect detector
-would give) or with the neighbours whose estimated normals face away cut.
+would give) or with the neighbours whose estimated normals face away cut ("splits": the cut leaves
+the cloud in pieces).
 """
 from __future__ import annotations
 
@@ -101,7 +102,9 @@ def contacts(shape: tfm.Shape, k: int, ref: np.ndarray) -> dict:
                est_facing=float(facing(est_n)[short].mean()))
     for name, keep in (("oracle", ~short), ("est_normals", ~facing(est_n))):
         W, M = robust_laplacian.mesh_laplacian(points, star_soup(points, est_n, neighbours, keep))
-        out[name] = deviation(low_spectrum(sp.csr_matrix(W), np.asarray(M.diagonal()).ravel()), ref)[0]
+        vals = low_spectrum(sp.csr_matrix(W), np.asarray(M.diagonal()).ravel())
+        # λ1 ≈ 0: the cut split the cloud into pieces
+        out[name] = "splits" if vals[0] < 1e-3 * ref[0] else f"{deviation(vals, ref)[0]:.2f}"
     return out
 
 
@@ -135,8 +138,7 @@ def main() -> int:
             cells.append("%.2f / %.3f" % table[c][-1])
         if args.contacts:
             r = contacts(shape, args.contacts, ref)
-            cells += [str(r["short"]), f"{r['mesh_facing']:.2f}", f"{r['est_facing']:.2f}", f"{r['oracle']:.2f}",
-                      f"{r['est_normals']:.2f}"]
+            cells += [str(r["short"]), f"{r['mesh_facing']:.2f}", f"{r['est_facing']:.2f}", r["oracle"], r["est_normals"]]
         print(f"| {i:03d} | " + " | ".join(cells) + " |", flush=True)
     print("\nper count: mean of the max over λ1..λ10, shapes above 0.4, mean of the median over λ1..λ20")
     for c in counts:
