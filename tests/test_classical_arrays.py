@@ -102,7 +102,9 @@ def test_zoomout_icp_and_scores_equal_the_torch_ones(pair):
             assert (p2p[marks[1]] == marks[0]).all()
     np.testing.assert_allclose(cl.icp_refine(C0, ax[1], ay[1], 5), icp_refine(T(C0), bx.evecs, by.evecs, 5).numpy(), atol=1e-10)
     np.testing.assert_array_equal(cl.adjoint_pointmap(C0, ax[1], ay[1]), adjoint_fmap_to_pointmap(T(C0), bx.evecs, by.evecs).numpy())
-    np.testing.assert_allclose(cl.pointmap_to_fmap(p2p, ax[1], ay[1], ay[2]), pointmap_to_fmap(T(p2p), bx.evecs, by.evecs, by.mass).numpy())
+    # Entries that vanish come out near 1e-16 either way, in digits that depend on the order of summation.
+    np.testing.assert_allclose(cl.pointmap_to_fmap(p2p, ax[1], ay[1], ay[2]),
+                               pointmap_to_fmap(T(p2p), bx.evecs, by.evecs, by.mass).numpy(), atol=1e-12)
     assert cl.orthogonality_error(p2p, ax[1], ay[1], ay[2]) == pytest.approx(orthogonality_error(T(p2p), bx.evecs, by.evecs, by.mass))
     with pytest.raises(ValueError, match="ZoomOut to k=41"):
         cl.zoomout(C0, ax[1], ay[1], ay[2], 41)
