@@ -437,3 +437,39 @@ def test_point_cloud_part_completes_without_the_filled_candidate():
     part = holes(s, 4, 0.15, seed=3)
     res = tfm.match(Shape(part.shape.verts, None), s, partial=True, k_init=20, k_final=60)
     assert res.p2p_s2t.shape == (part.shape.n_verts,) and "filled" not in (res.scores or {})
+
+
+def test_feature_disagreement_is_one_for_the_nearest_map_and_grows_off_it():
+    rng = np.random.default_rng(3)
+    fx = torch.tensor(rng.normal(size=(300, 8)))
+    truth = torch.tensor(rng.permutation(300)[:120])
+    fy = fx[truth] + 1e-3 * torch.tensor(rng.normal(size=(120, 8)))
+    nearest = P.nearest_feature_distances(fy, fx, chunk=7)  # chunks must not change it
+    assert torch.allclose(nearest, torch.cdist(fy, fx).min(dim=1).values)
+    assert P.feature_disagreement(truth, fy, fx) == pytest.approx(1.0, abs=1e-9)
+    assert P.feature_disagreement(truth.numpy(), fy, fx, nearest=nearest) == pytest.approx(1.0, abs=1e-9)
+    wrong = truth.clone()
+    wrong[:12] = torch.tensor(rng.integers(0, 300, 12))  # a tenth of the part sent astray
+    assert 10 < P.feature_disagreement(wrong, fy, fx) < P.feature_disagreement(torch.roll(truth, 1), fy, fx)
+
+
+def test_agreement_multiplies_each_candidates_score(body_match):
+    """The features of a network that knows the map (here the full shape's positions, read through
+    the true map with a little noise) leave the true map's score as it is and multiply a wrong
+    map's: the selection follows them."""
+    X, Y, cut, _, (dx, dy) = body_match
+    bx, by = X.basis(80), Y.basis(80)
+    rng = np.random.default_rng(0)
+    junk = rng.integers(0, X.n_verts, Y.n_verts)
+    fx = torch.as_tensor(X.verts)
+    fy = fx[torch.as_tensor(cut.kept)] + 1e-4 * torch.as_tensor(rng.normal(size=(Y.n_verts, 3)))
+    args = dict(verts_part=Y.verts, faces_part=Y.faces, verts_full=X.verts, faces_full=X.faces, k_init=20,
+                k_final=60, candidates=None, geodesic_iters=0, extra_maps={"truth": cut.kept, "junk": junk})
+    plain = {c["name"]: c for c in P.match_partial(by, bx, dy, dx, **args).candidates}
+    res = P.match_partial(by, bx, dy, dx, agreement=(fy, fx), **args)
+    for c in res.candidates:
+        assert c["score"] == pytest.approx(plain[c["name"]]["score"] * c["disagreement"], rel=1e-9)
+    ratios = {c["name"]: c["disagreement"] for c in res.candidates}
+    assert ratios["truth"] == pytest.approx(1.0, abs=1e-9) and ratios["junk"] > 100
+    assert [c["name"] for c in res.candidates if c["kept"]] == ["truth"]
+    assert all(c["disagreement"] is None for c in plain.values())

@@ -75,8 +75,10 @@ class MatchResult:
             ``partial=True``: each candidate's metric distortion + orientation score,
             :func:`~torchfmap.fmap.partial.candidate_score`, or for a part with holes covering at
             least :data:`FILLED_SCORE_COVERAGE` of the target the ``‖CᵀC − I‖`` of its map of the
-            part with the holes filled, keyed ``"wks"``/``"model"``,
-            ``"wks<energy>/k<k_init>"``, ``"filled"``, ``"filled-model"``); the lowest is kept.
+            part with the holes filled, with a model multiplied by the map's disagreement with the
+            network's features, :func:`~torchfmap.fmap.partial.feature_disagreement`; keyed
+            ``"wks"``/``"model"``, ``"wks<energy>/k<k_init>"``, ``"filled"``, ``"filled-model"``);
+            the lowest is kept.
         membership: with ``partial=True``, ``[n_target]`` in ``[0, 1]``: the region of the target
             the source covers (``fmap_t2s`` is then ``[k_source, k_target]``, rectangular).
     """
@@ -297,7 +299,8 @@ def _partial(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module | None, o:
         res = match_partial(by, bx, dy, dx, stiffness_full=X.operators()[0], verts_part=Y.verts, faces_part=Y.faces,
                             verts_full=X.verts, faces_full=X.faces, k_init=k_init, k_final=k_final,
                             step=int(o["step"]), refine=zoom, wks_candidates=net is not None,
-                            geodesic_iters=PARTIAL_GEODESIC_ITERS if zoom else 0, extra_maps=extra, score=score)
+                            geodesic_iters=PARTIAL_GEODESIC_ITERS if zoom else 0, extra_maps=extra, score=score,
+                            agreement=None if net is None else (dy, dx))
     tick("partial")
     # Several candidates compete (WKS solves, a model's, the filled part's): say which one won.
     cands = res.candidates

@@ -46,7 +46,9 @@ candidates (:data:`AUTO_CANDIDATES`) and keeps the one with the lowest ground-tr
 plus a small orientation term (:func:`~torchfmap.symmetry.orientation_score`, which rejects
 left–right flips, isometries the distortion cannot see). Maps found another way compete too
 (``extra_maps``: the matcher adds, for a part with holes, the part with its holes filled matched
-as a whole shape, :func:`~torchfmap.data.partial.fill_holes`).
+as a whole shape, :func:`~torchfmap.data.partial.fill_holes`). With a network's features
+(``agreement``), each score is multiplied by how far the map strays from the features
+(:func:`feature_disagreement`): the distortion alone ranks some wrong maps, nearly isometric, first.
 
 Everything is float64-safe and device-agnostic (tensors follow the bases' dtype and device); the
 features are any per-vertex functions (spectral descriptors or a network's features).
@@ -79,9 +81,11 @@ __all__ = [
     "boundary_weights",
     "candidate_score",
     "estimate_rank",
+    "feature_disagreement",
     "match_partial",
     "membership_from_pointmap",
     "metric_distortion",
+    "nearest_feature_distances",
     "partial_pointmap",
     "partial_wks",
     "partial_zoomout",
@@ -516,6 +520,32 @@ def candidate_score(p2p_yx, verts_part, faces_part, verts_full, faces_full, *, n
     o = orientation_score(p2p, *prepared)
     return d + w_orientation * (1.0 - o), d, o
 
+
+def nearest_feature_distances(feat_part: torch.Tensor, feat_full: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+    """``[n_y]``: for each part vertex, the distance from its features ``feat_part [n_y, d]`` to the
+    nearest of ``feat_full [n_x, d]`` (in chunks of ``chunk`` part vertices: never ``n_y × n_x``)."""
+    feat_full = feat_full.to(feat_part)
+    return torch.cat([torch.cdist(f, feat_full).min(dim=1).values for f in feat_part.split(chunk)])
+
+
+def feature_disagreement(p2p_yx, feat_part: torch.Tensor, feat_full: torch.Tensor,
+                         nearest: torch.Tensor | None = None) -> float:
+    """How far a part → full map strays from per-vertex features (dimensionless, ``≥ 1``):
+    ``mean_i ‖f_y(i) − f_x(p2p(i))‖ / mean_i min_j ‖f_y(i) − f_x(j)‖``; 1 when every part vertex
+    goes to its nearest neighbour in feature space.
+
+    Args:
+        p2p_yx: ``[n_y]`` full vertex of each part vertex.
+        feat_part ``[n_y, d]``, feat_full ``[n_x, d]``: the features (a network's).
+        nearest: ``[n_y]`` :func:`nearest_feature_distances` of these features, to share between maps.
+    """
+    if nearest is None:
+        nearest = nearest_feature_distances(feat_part, feat_full)
+    p2p = torch.as_tensor(_np(p2p_yx, np.int64), device=feat_part.device)
+    along = (feat_part - feat_full.to(feat_part)[p2p]).norm(dim=1)
+    return float(along.mean() / nearest.to(along).mean().clamp_min(torch.finfo(along.dtype).tiny))
+
+
 # ------------------------------------------------------------------------------------ entry point
 def _match_partial_one(
     basis_part, basis_full, desc_part: torch.Tensor, desc_full: torch.Tensor, *,
@@ -683,7 +713,8 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
                   candidates: str | tuple | list | None = "auto", n_score_samples: int = 30,
                   w_orientation_score: float = 0.1, wks_candidates: bool = False,
                   extra_maps: dict[str, np.ndarray | torch.Tensor] | None = None,
-                  score: Callable[[np.ndarray], float] | None = None, **kwargs) -> PartialResult:
+                  score: Callable[[np.ndarray], float] | None = None,
+                  agreement: tuple[torch.Tensor, torch.Tensor] | None = None, **kwargs) -> PartialResult:
     """Match a part Y to a full shape X: for each part vertex, its full vertex.
 
     Runs the solve + partial ZoomOut of :func:`_match_partial_one` (all its keyword arguments
@@ -717,12 +748,17 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
             used instead of :func:`candidate_score` (``distortion`` and ``orientation`` are then
             ``None`` in the report); the matcher passes the whole-shape ``‖CᵀC − I‖`` of the part
             with its holes filled.
+        agreement: ``(features_part [n_y, d], features_full [n_x, d])``: each candidate's score
+            (either kind) is multiplied by :func:`feature_disagreement` of its map. The matcher
+            passes a network's features: on the FAUST_r partial benchmark the distortion alone kept
+            a wrong map, closer to an isometry than the right one, on cuts (082 -> 083: 37.2), and
+            the filled part's ``‖CᵀC − I‖`` barely separates the candidates of holed parts.
 
     Returns:
         :class:`PartialResult` of the selected candidate; its ``candidates`` lists every candidate's
         ``name`` (``"features"``, ``"wks<first>/k<k_init>"`` or the ``extra_maps`` key), ``k_init``,
-        ``first``, ``score``, ``distortion``, ``orientation``, ``seconds`` and ``kept`` (whether
-        it is the one returned).
+        ``first``, ``score``, ``distortion``, ``orientation``, ``disagreement`` (``None`` without
+        ``agreement``), ``seconds`` and ``kept`` (whether it is the one returned).
     """
     import time
 
@@ -767,6 +803,7 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
     if len(runs) == 1 and not extra:
         return _match_partial_one(basis_part, basis_full, desc_part, desc_full, k_init=runs[0][0], **kwargs)
     prepared = _prepared_meshes(*meshes) if score is None else None
+    nearest = None if agreement is None else nearest_feature_distances(*agreement)
     best, best_score, report = None, math.inf, []
     jobs = [("features" if f is None else f"wks{f}/k{k}", k, f, None) for k, f in runs]
     jobs += [(name, k_given, None, m) for name, m in extra.items()]
@@ -781,8 +818,12 @@ def match_partial(basis_part, basis_full, desc_part: torch.Tensor, desc_full: to
                                                   prepared=prepared)
         else:
             value, dist, orient = float(score(_np(res.p2p_part2full, np.int64))), None, None
+        disagreement = None
+        if agreement is not None:
+            disagreement = feature_disagreement(res.p2p_part2full, *agreement, nearest=nearest)
+            value *= disagreement
         report.append({"name": name, "k_init": k_init, "first": first, "score": value, "distortion": dist,
-                       "orientation": orient, "seconds": time.perf_counter() - t})
+                       "orientation": orient, "disagreement": disagreement, "seconds": time.perf_counter() - t})
         if best is None or value < best_score:
             best, best_score, kept = res, value, len(report) - 1
     for i, r in enumerate(report):
