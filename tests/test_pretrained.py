@@ -196,3 +196,27 @@ def test_pretrained_partial_from_the_command_line(faust_dir: Path, tmp_path: Pat
     keep = rows >= 0
     err = evaluate_pairs({0: (sb, None)}, [(0, p2p, rows[keep], cb[keep])])[0].mean()
     assert err < 0.04, err
+
+
+def test_pretrained_partial_cut_the_distortion_alone_gets_wrong(faust_dir: Path, tmp_path: Path, monkeypatch):
+    """082 cut as the partial benchmark cuts it (at 083's area, 28 % removed) onto 083, from the
+    command line with an empty cache: the WKS candidate that distorts geodesics least is a wrong map
+    (37.2 ×100, kept by the distortion alone, with or without the model); weighted by its
+    disagreement with the network's features, the kept map measures 1.96 (exact, 300 points)."""
+    from torchfmap.cli import main
+    from torchfmap.data.partial import part_ground_truth, random_part
+
+    monkeypatch.setenv("TORCHFMAP_CACHE", str(tmp_path / "cache"))
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_082", "tr_reg_083"))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in ("tr_reg_082", "tr_reg_083"))
+    sa = tfm.Shape(sa.verts * np.sqrt(sb.area() / sa.area()), sa.faces)
+    part = random_part(sa, "cut", seed=4823)
+    tfm.save_shape(part.shape, tmp_path / "part.off")
+    out = tmp_path / "map.txt"
+    assert main(["match", str(tmp_path / "part.off"), str(faust_dir / "off" / "tr_reg_083.off"), "-o", str(out),
+                 "--partial", "--model", "pretrained_partial"]) == 0
+    p2p = np.loadtxt(out, dtype=np.int64)
+    rows = part_ground_truth(ca, part.kept, sa.n_verts)
+    keep = rows >= 0
+    err = evaluate_pairs({0: (sb, None)}, [(0, p2p, rows[keep], cb[keep])])[0].mean()
+    assert err < 0.04, err
