@@ -114,8 +114,26 @@ def test_shapes_as_point_clouds_trains_and_validates_on_point_clouds(tmp_cache):
     assert np.all(np.isfinite(err)) and err.max() > 0
     with pytest.raises(ValueError, match="only 'pointcloud'"):
         smoke_datamodule(shapes_as="decimate")
-    with pytest.raises(ValueError, match="does not combine"):
+    with pytest.raises(ValueError, match="combines only with point-cloud discretizations"):
         smoke_datamodule(shapes_as="pointcloud", discretizations=["decimate"])
+
+
+def test_point_clouds_also_train_on_their_decimated_meshes_vertices(tmp_cache):
+    """``shapes_as: pointcloud`` with ``discretizations: [decimate+pointcloud]``: beside each
+    training cloud, the vertices of its decimated mesh as a cloud (fewer, unevenly spread points);
+    every shape is a cloud and validation stays on the clouds as given."""
+    dm = smoke_datamodule(shapes_as="pointcloud", discretizations=["decimate+pointcloud"])
+    dm.prepare_data()
+    dm.setup("fit")
+    originals = [n for n in dm.train_names if "~" not in n]
+    assert len(dm.train_names) == 2 * len(originals) and not any("~" in n for n in dm.val_names)
+    assert all(dm.store[n]["faces"] is None for n in dm.train_names + dm.val_names)
+    full, dec = dm.store[originals[0]], dm.store[f"{originals[0]}~decimate+pointcloud"]
+    assert dec["verts"].shape[0] < 0.8 * full["verts"].shape[0]
+    m = FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8)
+    pair = next(i for i, (a, b) in enumerate(dm.train_dataset().pairs) if a.endswith("~decimate+pointcloud"))
+    loss, _ = m.compute_loss(collate_pair([dm.train_dataset()[pair]]))
+    assert torch.isfinite(loss)
 
 def test_checkpoints_say_what_the_model_was_trained_on(tmp_cache, tmp_path):
     """``shapes`` in a checkpoint: a point-cloud run's model is not trilaterated between point

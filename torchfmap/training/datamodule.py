@@ -128,8 +128,14 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
 
 
 #: Discretisations a training shape can also be given in (``data.discretizations``): what scans,
-#: remeshers and point clouds change while the surface stays the same.
-DISCRETIZATIONS = ("decimate", "subdivide", "decimate+subdivide", "pointcloud")
+#: remeshers and point clouds change while the surface stays the same. ``"decimate+pointcloud"``:
+#: the decimated mesh's vertices as a point cloud, denser where the surface curves (as scanners'
+#: clouds are), which the uniform FAUST_r clouds do not teach.
+DISCRETIZATIONS = ("decimate", "subdivide", "decimate+subdivide", "pointcloud", "decimate+pointcloud")
+
+
+def _is_cloud(kind: str) -> bool:
+    return kind.endswith("pointcloud")
 
 
 def _check_discretization(kind: str) -> None:
@@ -161,16 +167,19 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
         if kind == "pointcloud":
             new = Shape(shape.verts, None, name=shape.name)
         else:
+            mesh_kind = kind.removesuffix("+pointcloud")
             # Quadric decimation now and then leaves a non-manifold edge (FAUST_r 021 at half the
             # faces); a slightly different face count does not.
             for fraction in (0.5, 0.48, 0.52, 0.45, 0.55):
                 try:
-                    new = remesh(shape, kind, fraction)
+                    new = remesh(shape, mesh_kind, fraction)
                     break
                 except ShapeError as exc:
                     error = exc
             else:
                 raise error
+            if _is_cloud(kind):
+                new = Shape(new.verts, None, name=shape.name)
         save_shape(new, out)
     return out
 
@@ -359,7 +368,8 @@ class PairDataModule(L.LightningDataModule):
         shapes_as: one kind of :data:`DISCRETIZATIONS`: every shape, training and validation, is
             given in it instead of as its file (``"pointcloud"``: a model for point clouds, trained
             and validated on the Laplacian it will read). Only ``"pointcloud"``: it keeps every
-            vertex, so ground truth still holds.
+            vertex, so ground truth still holds. It combines with point-cloud ``discretizations``
+            only (``"decimate+pointcloud"``), so that every training shape is a cloud.
         cloud_neighbors: neighbours per point of the point-cloud Laplacian, for the point clouds
             among the shapes (recorded in the model's checkpoint, so that matching reads the same).
         partial: kinds of :data:`~torchfmap.data.partial.PARTS` (learned partial matching): every
@@ -412,8 +422,9 @@ class PairDataModule(L.LightningDataModule):
         if shapes_as is not None and shapes_as != "pointcloud":
             # only the point cloud keeps every vertex where it was, so that ground truth still holds
             raise ValueError(f"data.shapes_as={shapes_as!r}: only 'pointcloud' keeps the vertices that ground truth indexes")
-        if shapes_as is not None and (self.discretizations or partial):
-            raise ValueError("data.shapes_as replaces every shape; it does not combine with discretizations or partial")
+        if shapes_as is not None and (partial or not all(_is_cloud(k) for k in self.discretizations)):
+            raise ValueError("data.shapes_as replaces every shape with a point cloud; it combines only with point-cloud "
+                             "discretizations, and not with partial")
         self.shapes_as = shapes_as
         self.cloud_neighbors = int(cloud_neighbors)
         self.partial = list(partial or ())
