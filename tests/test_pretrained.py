@@ -156,7 +156,7 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
 def test_point_cloud_model_matches_the_pair_the_mesh_model_fails(faust_dir: Path):
     """094 -> 097 as face-less point clouds: the mesh-trained model's map is 19.1 (measured, exact,
-    on the meshes) with or without trilateration; the model trained on point clouds 2.88, from its
+    on the meshes) with or without trilateration; the model trained on point clouds 3.22, from its
     own map after ZoomOut, which is not trilaterated (its checkpoint says it was trained on point
     clouds). Two point clouds with the mesh-trained model are pointed to it."""
     import warnings
@@ -219,4 +219,23 @@ def test_pretrained_partial_cut_the_distortion_alone_gets_wrong(faust_dir: Path,
     rows = part_ground_truth(ca, part.kept, sa.n_verts)
     keep = rows >= 0
     err = evaluate_pairs({0: (sb, None)}, [(0, p2p, rows[keep], cb[keep])])[0].mean()
+    assert err < 0.04, err
+
+
+@pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
+def test_point_cloud_model_reads_unevenly_spread_points(faust_dir: Path):
+    """082 -> 080 as the vertices of their decimated meshes (half the faces, points denser where the
+    surface curves), face-less: 2.16 (exact, on the decimated target mesh, ground truth by nearest
+    vertex), where the point-cloud model trained on evenly spread clouds only gave 20.4 (measured)."""
+    from torchfmap.data.remesh import remesh, transfer_correspondence
+
+    meshes, gts = [], []
+    for name in ("tr_reg_082", "tr_reg_080"):
+        s = tfm.load_shape(faust_dir / "off" / f"{name}.off")
+        d = remesh(s, "decimate")
+        meshes.append(d)
+        gts.append(transfer_correspondence(s, np.loadtxt(faust_dir / "corres" / f"{name}.vts", dtype=np.int64) - 1, d))
+    res = tfm.match(tfm.Shape(meshes[0].verts, None), tfm.Shape(meshes[1].verts, None), model="pretrained_pointcloud",
+                    cache=False)
+    err = evaluate_pairs({0: (meshes[1], None)}, [(0, res.p2p_s2t, gts[0], gts[1])])[0].mean()
     assert err < 0.04, err
