@@ -7,7 +7,10 @@ did not train for.
 
 Sets: ``faust``: every ``--every``-th of the 380 ordered FAUST_r test pairs of 080–099 (``--limit``
 of them; ``--shapes 0-79``: of the training shapes' pairs instead); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r vertices; the
-model was trained on meshes); ``synthetic``: consecutive pairs of 12 generated bodies
+model was trained on meshes); ``decimated_pointcloud``: the same pairs as the vertices of their meshes
+decimated to half the faces (``torchfmap.data.remesh.remesh(shape, "decimate")``: unevenly spread
+points, denser where the surface curves, as scanners' are), ground truth moved to the nearest
+vertex, errors on the decimated target mesh; ``synthetic``: consecutive pairs of 12 generated bodies
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
 ``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps)`` (ZoomOut to 200 both
 ways); errors are exact geodesic errors on the target ×100 (for a point cloud, on the mesh its
@@ -37,6 +40,7 @@ from _results import FAUST_R, load_results
 import torchfmap as tfm
 from torchfmap.data import pairs as all_pairs
 from torchfmap.data import read_vts, shape_family
+from torchfmap.data.remesh import remesh, transfer_correspondence
 from torchfmap.eval import geodesic_error
 from torchfmap.shape import ShapeWarning
 
@@ -45,16 +49,21 @@ def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, 
     """``(set, name, source, target, corr_source, corr_target, measured_on)`` for every pair to run
     (``measured_on``: the shape whose geodesics measure the errors; ``shapes``: the FAUST_r ids paired)."""
     faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in shapes])][::every][:limit]
-    for kind in [s for s in sets if s in ("faust", "pointcloud")]:
+    for kind in [s for s in sets if s in ("faust", "pointcloud", "decimated_pointcloud")]:
         if data is None:
             print(f"no FAUST_r at {FAUST_R}: set {kind} skipped", file=sys.stderr)
             continue
         for a, b in faust:
             sa, sb = (tfm.load_shape(data / "off" / f"{n}.off") for n in (a, b))
-            mesh_b = sb
-            if kind == "pointcloud":
-                sa, sb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
             ca, cb = (read_vts(data / "corres" / f"{n}.vts", s.n_verts) for n, s in ((a, sa), (b, sb)))
+            if kind == "decimated_pointcloud":
+                # Ground truth follows to the nearest vertex of each decimated mesh (an offset of about
+                # 0.5 x100, benchmarks/remeshing.py), and errors are measured on the decimated target.
+                (sa, ca), (sb, cb) = ((d, transfer_correspondence(s, c, d))
+                                      for s, c, d in ((sa, ca, remesh(sa, "decimate")), (sb, cb, remesh(sb, "decimate"))))
+            mesh_b = sb
+            if kind != "faust":
+                sa, sb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
             yield kind, f"{a}->{b}", sa, sb, ca, cb, sb if pc_heat else mesh_b
     if "synthetic" in sets:
         bodies = shape_family(12, seed=3)

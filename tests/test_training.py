@@ -135,6 +135,7 @@ def test_point_clouds_also_train_on_their_decimated_meshes_vertices(tmp_cache):
     loss, _ = m.compute_loss(collate_pair([dm.train_dataset()[pair]]))
     assert torch.isfinite(loss)
 
+
 def test_checkpoints_say_what_the_model_was_trained_on(tmp_cache, tmp_path):
     """``shapes`` in a checkpoint: a point-cloud run's model is not trilaterated between point
     clouds by the matcher (:func:`torchfmap.match`); a mesh run's is. ``cloud_neighbors``: the
