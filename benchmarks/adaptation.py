@@ -49,6 +49,16 @@ def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, 
     """``(set, name, source, target, corr_source, corr_target, measured_on)`` for every pair to run
     (``measured_on``: the shape whose geodesics measure the errors; ``shapes``: the FAUST_r ids paired)."""
     faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in shapes])][::every][:limit]
+    decimated: dict[str, tuple] = {}
+
+    def decimate(name: str, shape, corr):
+        """The mesh at half its faces with its ground truth moved to the nearest vertex (an offset of
+        about 0.5 x100, benchmarks/remeshing.py), once per shape: each shape is in many pairs."""
+        if name not in decimated:
+            mesh = remesh(shape, "decimate")
+            decimated[name] = mesh, transfer_correspondence(shape, corr, mesh)
+        return decimated[name]
+
     for kind in [s for s in sets if s in ("faust", "pointcloud", "decimated_pointcloud")]:
         if data is None:
             print(f"no FAUST_r at {FAUST_R}: set {kind} skipped", file=sys.stderr)
@@ -56,11 +66,8 @@ def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, 
         for a, b in faust:
             sa, sb = (tfm.load_shape(data / "off" / f"{n}.off") for n in (a, b))
             ca, cb = (read_vts(data / "corres" / f"{n}.vts", s.n_verts) for n, s in ((a, sa), (b, sb)))
-            if kind == "decimated_pointcloud":
-                # Ground truth follows to the nearest vertex of each decimated mesh (an offset of about
-                # 0.5 x100, benchmarks/remeshing.py), and errors are measured on the decimated target.
-                (sa, ca), (sb, cb) = ((d, transfer_correspondence(s, c, d))
-                                      for s, c, d in ((sa, ca, remesh(sa, "decimate")), (sb, cb, remesh(sb, "decimate"))))
+            if kind == "decimated_pointcloud":  # errors are then measured on the decimated target
+                (sa, ca), (sb, cb) = decimate(a, sa, ca), decimate(b, sb, cb)
             mesh_b = sb
             if kind != "faust":
                 sa, sb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
