@@ -8,7 +8,7 @@ did not train for.
 Sets: ``faust``: every ``--every``-th of the 380 ordered FAUST_r test pairs of 080–099 (``--limit``
 of them; ``--shapes 0-79``: of the training shapes' pairs instead); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r vertices; the
 model was trained on meshes); ``decimated_pointcloud``: the same pairs as the vertices of their meshes
-decimated to half the faces (``torchfmap.data.remesh.remesh(shape, "decimate")``: unevenly spread
+decimated to half the faces (``torchfmap.data.remesh_with_correspondence(shape, corr, "decimate")``: unevenly spread
 points, denser where the surface curves, as scanners' are), ground truth moved to the nearest
 vertex, errors on the decimated target mesh; ``synthetic``: consecutive pairs of 12 generated bodies
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
@@ -40,7 +40,7 @@ from _results import FAUST_R, load_results
 import torchfmap as tfm
 from torchfmap.data import pairs as all_pairs
 from torchfmap.data import read_vts, shape_family
-from torchfmap.data.remesh import remesh, transfer_correspondence
+from torchfmap.data.remesh import remesh_with_correspondence
 from torchfmap.eval import geodesic_error
 from torchfmap.shape import ShapeWarning
 
@@ -55,8 +55,7 @@ def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, 
         """The mesh at half its faces with its ground truth moved to the nearest vertex (an offset of
         about 0.5 x100, benchmarks/remeshing.py), once per shape: each shape is in many pairs."""
         if name not in decimated:
-            mesh = remesh(shape, "decimate")
-            decimated[name] = mesh, transfer_correspondence(shape, corr, mesh)
+            decimated[name] = remesh_with_correspondence(shape, corr, "decimate")
         return decimated[name]
 
     for kind in [s for s in sets if s in ("faust", "pointcloud", "decimated_pointcloud")]:

@@ -123,7 +123,7 @@ def main() -> None:
                 # FAUST_r's meshes are scaled one by one (one person's poses: areas 0.40 to 0.69),
                 # and a part is matched in its full shape's units (its area fraction is read):
                 # shape a is brought to b's area first, as a scan of the same person would come.
-                sa = tfm.Shape(sa.verts * np.sqrt(sb.area() / sa.area()), sa.faces, sa.name, sa.path)
+                sa = sa.scaled_to_area(sb.area())
             part = random_part(sa, kind, seed=1000 * p + a * 10 + b % 10)
             src, tgt = ground_truth(part.kept, vts_a, vts_b, sa.n_verts)
             if args.eval_points and src.size > args.eval_points:

@@ -23,7 +23,7 @@ import numpy as np
 
 import torchfmap as tfm
 from torchfmap.data import faust_split, pairs as all_pairs, read_vts, write_dataset
-from torchfmap.data.remesh import ground_truth_offset, remesh, transfer_correspondence
+from torchfmap.data.remesh import ground_truth_offset, remesh_with_correspondence
 from torchfmap.eval import GeodesicDistances, evaluate_pairs
 from torchfmap.learned import load_model
 from torchfmap.matching import match_with_model
@@ -59,8 +59,8 @@ def main() -> int:
         if variant == "original":
             shapes, gts, offset = base, corr, 0.0
         else:
-            shapes = {n: remesh(base[n], variant) for n in names}
-            gts = {n: transfer_correspondence(base[n], corr[n], shapes[n]) for n in names}
+            remeshed = {n: remesh_with_correspondence(base[n], corr[n], variant) for n in names}
+            shapes, gts = ({n: r[i] for n, r in remeshed.items()} for i in (0, 1))
             offset = float(np.mean([ground_truth_offset(base[n], corr[n], shapes[n], gts[n]) for n in names]))
             if args.write:
                 write_dataset(Path(args.write) / variant.replace("+", "_"), [shapes[n] for n in names], [gts[n] for n in names], pair_list)

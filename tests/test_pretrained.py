@@ -209,7 +209,7 @@ def test_pretrained_partial_cut_the_distortion_alone_gets_wrong(faust_dir: Path,
     monkeypatch.setenv("TORCHFMAP_CACHE", str(tmp_path / "cache"))
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in ("tr_reg_082", "tr_reg_083"))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in ("tr_reg_082", "tr_reg_083"))
-    sa = tfm.Shape(sa.verts * np.sqrt(sb.area() / sa.area()), sa.faces)
+    sa = sa.scaled_to_area(sb.area())
     part = random_part(sa, "cut", seed=4823)
     tfm.save_shape(part.shape, tmp_path / "part.off")
     out = tmp_path / "map.txt"
@@ -227,14 +227,12 @@ def test_point_cloud_model_reads_unevenly_spread_points(faust_dir: Path):
     """082 -> 080 as the vertices of their decimated meshes (half the faces, points denser where the
     surface curves), face-less: 2.16 (exact, on the decimated target mesh, ground truth by nearest
     vertex), where the point-cloud model trained on evenly spread clouds only gave 20.4 (measured)."""
-    from torchfmap.data.remesh import remesh, transfer_correspondence
+    from torchfmap.data import remesh_with_correspondence
 
-    meshes, gts = [], []
-    for name in ("tr_reg_082", "tr_reg_080"):
-        s = tfm.load_shape(faust_dir / "off" / f"{name}.off")
-        d = remesh(s, "decimate")
-        meshes.append(d)
-        gts.append(transfer_correspondence(s, np.loadtxt(faust_dir / "corres" / f"{name}.vts", dtype=np.int64) - 1, d))
+    meshes, gts = zip(*(remesh_with_correspondence(tfm.load_shape(faust_dir / "off" / f"{name}.off"),
+                                                   np.loadtxt(faust_dir / "corres" / f"{name}.vts", dtype=np.int64) - 1,
+                                                   "decimate")
+                        for name in ("tr_reg_082", "tr_reg_080")))
     res = tfm.match(tfm.Shape(meshes[0].verts, None), tfm.Shape(meshes[1].verts, None), model="pretrained_pointcloud",
                     cache=False)
     err = evaluate_pairs({0: (meshes[1], None)}, [(0, res.p2p_s2t, gts[0], gts[1])])[0].mean()

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import torchfmap as tfm
-from torchfmap.data.remesh import ground_truth_offset, remesh, subdivide, transfer_correspondence
+from torchfmap.data.remesh import (ground_truth_offset, remesh, remesh_with_correspondence, subdivide,
+                                   transfer_correspondence)
 from torchfmap.shape import validate_shape
 
 
@@ -39,6 +40,16 @@ def test_decimate_makes_a_valid_coarser_mesh(make_bumpy_sphere):
     ds = remesh(s, "decimate+subdivide")
     validate_shape(ds)
     assert ds.n_verts > s.n_verts
+
+
+def test_remesh_with_correspondence_carries_the_ground_truth(make_bumpy_sphere):
+    s = make_bumpy_sphere(2)
+    corr = np.arange(0, s.n_verts, 5)
+    new, new_corr = remesh_with_correspondence(s, corr, "subdivide")
+    assert new.n_verts > s.n_verts and new_corr.dtype == np.int64
+    np.testing.assert_array_equal(new_corr, corr)  # subdivision keeps the old vertices first
+    with pytest.raises(ValueError, match="unknown remeshing"):
+        remesh_with_correspondence(s, corr, "voxel")
 
 
 def test_remesh_rejects_unknown_kind(make_bumpy_sphere):

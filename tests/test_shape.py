@@ -142,6 +142,16 @@ def test_normalize_area_and_center(tmp_path, make_icosphere):
     np.testing.assert_allclose(both.verts, (raw.verts - raw.verts.mean(0)) / np.sqrt(raw.area()), atol=1e-6)
 
 
+def test_scaled_to_area_scales_about_the_origin(make_bumpy_sphere):
+    s = make_bumpy_sphere(1)
+    t = s.scaled_to_area(4 * s.area())
+    assert t.area() == pytest.approx(4 * s.area(), rel=1e-12)
+    np.testing.assert_allclose(t.verts, 2 * s.verts, rtol=1e-12)
+    np.testing.assert_array_equal(t.faces, s.faces)
+    with pytest.raises(ValueError, match="area must be positive"):
+        s.scaled_to_area(0.0)
+
+
 def test_normalized_point_cloud_is_centered():
     rng = np.random.default_rng(0)
     pc = Shape(rng.normal(size=(200, 3)) + 4.0)

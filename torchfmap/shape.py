@@ -84,6 +84,14 @@ class Shape:
             verts /= np.sqrt(Shape(verts, self.faces).area())
         return Shape(verts, None if self.faces is None else self.faces.copy(), self.name, self.path)
 
+    def scaled_to_area(self, area: float) -> "Shape":
+        """A copy scaled about the origin to total area ``area`` (units²): how a part is brought to
+        its full shape's units, or one of two shapes stored at different scales to the other's."""
+        if not np.isfinite(area) or area <= 0:
+            raise ValueError(f"{self._label()}: target area must be positive and finite, got {area}")
+        verts = self.verts * np.sqrt(area / self.area())
+        return Shape(verts, None if self.faces is None else self.faces.copy(), self.name, self.path)
+
     def _label(self) -> str:
         return self.path or self.name or "shape"
 

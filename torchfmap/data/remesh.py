@@ -13,7 +13,8 @@ from scipy.spatial import cKDTree
 
 from ..shape import Shape, ShapeError, validate_shape
 
-__all__ = ["decimate", "collapse", "subdivide", "remesh", "transfer_correspondence", "ground_truth_offset", "REMESH_KINDS"]
+__all__ = ["decimate", "collapse", "subdivide", "remesh", "remesh_with_correspondence", "transfer_correspondence",
+           "ground_truth_offset", "REMESH_KINDS"]
 
 #: Remeshing recipes understood by :func:`remesh`.
 REMESH_KINDS = ("decimate", "decimate+subdivide", "subdivide")
@@ -104,6 +105,16 @@ def transfer_correspondence(old: Shape, corr: np.ndarray, new: Shape) -> np.ndar
     if corr.size and (corr.min() < 0 or corr.max() >= old.n_verts):
         raise ShapeError(f"{old._label()}: correspondence indexes vertex {int(corr.max())} of {old.n_verts}")
     return cKDTree(new.verts).query(old.verts[corr])[1].astype(np.int64)
+
+
+def remesh_with_correspondence(shape: Shape, corr: np.ndarray, kind: str,
+                               fraction: float = 0.5) -> tuple[Shape, np.ndarray]:
+    """:func:`remesh` ``shape`` and carry its ground truth to the new vertices
+    (:func:`transfer_correspondence`): ``(new shape, [p] int64 vertex ids of it)``. The transfer
+    moves each ground-truth point to its nearest new vertex; :func:`ground_truth_offset` measures
+    what that adds to every error."""
+    new = remesh(shape, kind, fraction)
+    return new, transfer_correspondence(shape, corr, new)
 
 
 def ground_truth_offset(old: Shape, corr: np.ndarray, new: Shape, new_corr: np.ndarray) -> float:
