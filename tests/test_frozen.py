@@ -137,7 +137,7 @@ def test_point_clouds_are_read_through_the_laplacian_the_model_was_trained_on(tm
     assert default.cloud_neighbors == 30 and default.key != twelve.key
     assert not np.allclose(default.operators()[1], twelve.operators()[1])
     mesh = tfm.PreparedShape(_blob(), cache=False)
-    assert mesh.with_cloud_neighbors(12) is mesh and twelve.with_cloud_neighbors(12) is twelve
+    assert mesh.with_cloud_laplacian(12) is mesh and twelve.with_cloud_laplacian(12) is twelve
     assert mesh.key == tfm.PreparedShape(_blob(), cache=False, cloud_neighbors=12).key
     expected = tfm.match(*(tfm.PreparedShape(c, cache=False, cloud_neighbors=12) for c in clouds), tmp_path / "m.ckpt",
                          k_final=24).p2p_s2t

@@ -81,15 +81,19 @@ def _read_frozen(model: str | None) -> Any:
         return None
 
 
-def _cloud_neighbors(frozen: Any) -> int | None:
-    """The neighbour count point clouds are prepared with for the model read by :func:`_read_frozen`."""
-    return None if frozen is None else frozen.config["cloud_neighbors"]
+def _cloud_laplacian(frozen: Any) -> dict[str, Any]:
+    """How point clouds are prepared for the model read by :func:`_read_frozen` (the
+    ``cloud_neighbors`` and ``cloud_contacts`` options of :class:`~torchfmap.PreparedShape`)."""
+    if frozen is None:
+        return {}
+    return {"cloud_neighbors": frozen.config["cloud_neighbors"], "cloud_contacts": frozen.config["cloud_contacts"]}
 
 
 def _prepared_pair(source: str, target: str, cache: bool = True, partial: bool = False,
-                   cloud_neighbors: int | None = None):
+                   cloud: dict[str, Any] | None = None):
     """Load and prepare two shapes that must share a file format (the suffix decides); with
-    ``partial``, the source at the target's scale (a part keeps its area fraction)."""
+    ``partial``, the source at the target's scale (a part keeps its area fraction); ``cloud``:
+    point-cloud options (:func:`_cloud_laplacian`)."""
     from .prepared import PreparedShape
 
     s_suf, t_suf = Path(source).suffix.lower(), Path(target).suffix.lower()
@@ -101,9 +105,8 @@ def _prepared_pair(source: str, target: str, cache: bool = True, partial: bool =
             f"source and target have different file formats ({source}: '{s_suf or 'none'}', "
             f"{target}: '{t_suf or 'none'}'); convert one so both use the same format"
         )
-    full = PreparedShape.load(target, cache=cache, cloud_neighbors=cloud_neighbors)
-    return PreparedShape.load(source, cache=cache, scale=full.scale if partial else None,
-                              cloud_neighbors=cloud_neighbors), full
+    full = PreparedShape.load(target, cache=cache, **(cloud or {}))
+    return PreparedShape.load(source, cache=cache, scale=full.scale if partial else None, **(cloud or {})), full
 
 
 def read_map_file(path: str | os.PathLike, n_source: int, n_target: int) -> np.ndarray:
@@ -541,7 +544,7 @@ def cmd_match(args: argparse.Namespace) -> int:
     t_all = time.perf_counter()
     frozen = _read_frozen(args.model)
     source, target = _prepared_pair(args.source, args.target, cache=not args.no_cache, partial=bool(args.partial),
-                                    cloud_neighbors=_cloud_neighbors(frozen))
+                                    cloud=_cloud_laplacian(frozen))
     landmarks = None
     if args.landmarks is not None:
         from .prepared import landmark_vertices
@@ -629,9 +632,9 @@ def _match_pairs(args: argparse.Namespace) -> int:
     t_all = time.perf_counter()
     prepared: dict[str, PreparedShape] = {}
     frozen = _read_frozen(args.model)
-    cloud_neighbors = _cloud_neighbors(frozen)
+    cloud = _cloud_laplacian(frozen)
     for path in dict.fromkeys(p for pr in pair_list for p in pr):
-        prepared[path] = PreparedShape.load(path, cache=not args.no_cache, cloud_neighbors=cloud_neighbors)
+        prepared[path] = PreparedShape.load(path, cache=not args.no_cache, **cloud)
     print(f"{len(pair_list)} pairs of {len(prepared)} shapes from {args.pairs} -> {out_dir}/")
     # The first four shapes the pairs name: what the background children solve while torch loads
     # (the others are solved as the batch reaches them, under its progress bar).
@@ -914,7 +917,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         raise CLIError(f"{out}: texture coordinates are written to an .obj mesh (or a text file)")
     frozen = _read_frozen(args.model)
     T, S = _prepared_pair(args.target, args.source, cache=not args.no_cache, partial=bool(args.partial),
-                          cloud_neighbors=_cloud_neighbors(frozen))
+                          cloud=_cloud_laplacian(frozen))
     n_s = S.n_original
     kind = "labels" if args.labels else "function" if args.function else "colors" if args.colors is not None else "uv"
     if args.labels:

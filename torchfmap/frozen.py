@@ -35,7 +35,8 @@ _MIN_TIME = 1e-8
 #: What a frozen model reads from its checkpoint's hyper-parameters, with ``FMapNet``'s defaults for
 #: what older checkpoints leave out (a test holds the two to each other).
 CONFIG_DEFAULTS: dict[str, Any] = dict(input="xyz", n_wks=128, k_eig=128, k=50, lam=1e-3, mask="resolvent", tau=0.07,
-                                       up_axis="z", shapes="mesh", cloud_neighbors=CLOUD_NEIGHBORS)
+                                       up_axis="z", shapes="mesh", cloud_neighbors=CLOUD_NEIGHBORS,
+                                       cloud_contacts=False)
 
 
 @dataclass

@@ -217,7 +217,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
             net = load_model(model)
         # point clouds read through the Laplacian the model was trained on
         n_cloud = int(net.config.get("cloud_neighbors", X.cloud_neighbors))
-        X, Y = X.with_cloud_neighbors(n_cloud), Y.with_cloud_neighbors(n_cloud)
+        contacts = bool(net.config.get("cloud_contacts", False))
+        X, Y = X.with_cloud_laplacian(n_cloud, contacts), Y.with_cloud_laplacian(n_cloud, contacts)
         tick("model")
     lm = None if landmarks is None else landmark_vertices(landmarks, Y, X)
     if model is None:

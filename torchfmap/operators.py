@@ -84,7 +84,8 @@ def mass_matrix(verts: np.ndarray, faces: np.ndarray, kind: str = "lumped") -> s
 
 
 def laplacian_and_mass(
-    shape: "ShapeLike", *, laplacian: str = "cotan", mass: str = "lumped", n_neighbors: int | None = None
+    shape: "ShapeLike", *, laplacian: str = "cotan", mass: str = "lumped", n_neighbors: int | None = None,
+    cut_contacts: bool = False,
 ) -> tuple[sp.csr_matrix, np.ndarray | sp.csr_matrix]:
     """Stiffness ``W`` ``[n, n]`` and mass (``[n]`` lumped or ``[n, n]`` FEM) of a shape.
 
@@ -96,6 +97,8 @@ def laplacian_and_mass(
             clouds always use ``"robust"``.
         mass: ``"lumped"`` or ``"fem"`` (FEM only with ``laplacian="cotan"``).
         n_neighbors: neighbourhood size of the point-cloud Laplacian (default :data:`CLOUD_NEIGHBORS`).
+        cut_contacts: for a point cloud, remove the edges that join two surfaces which only touch
+            (:func:`torchfmap.contacts.cut_contacts`); a mesh has none.
 
     A point cloud's operators do not depend on where it lies (they are built on its centred points).
     """
@@ -114,8 +117,12 @@ def laplacian_and_mass(
             # cloud's position (FAUST_r 080 moved by 0.1: 40 % of the entries, the area by 0.5 %),
             # though not with its scale.
             points = np.asarray(shape.verts, dtype=np.float64)
-            L, M = robust_laplacian.point_cloud_laplacian(points - points.mean(0),
-                                                          n_neighbors=n_neighbors or CLOUD_NEIGHBORS)
+            points = points - points.mean(0)
+            L, M = robust_laplacian.point_cloud_laplacian(points, n_neighbors=n_neighbors or CLOUD_NEIGHBORS)
+            if cut_contacts:
+                from .contacts import cut_contacts as cut
+
+                L = cut(points, L)[0]
         else:
             L, M = robust_laplacian.mesh_laplacian(shape.verts, shape.faces)
         return sp.csr_matrix(L), np.asarray(M.diagonal()).ravel()

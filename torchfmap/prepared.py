@@ -60,6 +60,8 @@ class PreparedShape:
         cloud_neighbors: for a point cloud, the neighbours per point of its Laplacian (and of the
             area it is normalised by); default :data:`~torchfmap.operators.CLOUD_NEIGHBORS`.
             Ignored for meshes.
+        cloud_contacts: for a point cloud, cut its Laplacian's edges between surfaces that only
+            touch (:func:`~torchfmap.contacts.cut_contacts`). Ignored for meshes.
         cache: read and write the disk cache; cache_dir: its directory (default :func:`~torchfmap.cache_dir`).
 
         clean: repair the shape first (:func:`~torchfmap.shape.clean_shape`: duplicate vertices
@@ -81,12 +83,14 @@ class PreparedShape:
 
     def __init__(self, shape: Shape, *, normalize: bool = True, scale: float | None = None, laplacian: str = "cotan",
                  clean: bool = True, min_component_area: float | None = None, cache: bool = True,
-                 cache_dir: str | os.PathLike | None = None, cloud_neighbors: int | None = None) -> None:
+                 cache_dir: str | os.PathLike | None = None, cloud_neighbors: int | None = None,
+                 cloud_contacts: bool = False) -> None:
         if laplacian not in ("cotan", "robust"):
             raise ValueError(f"unknown laplacian {laplacian!r} (expected 'cotan' or 'robust')")
         self.cloud_neighbors = int(cloud_neighbors or CLOUD_NEIGHBORS)
         if self.cloud_neighbors < 3:
             raise ValueError(f"cloud_neighbors must be at least 3, got {cloud_neighbors}")
+        self.cloud_contacts = bool(cloud_contacts)
         self._options = dict(normalize=normalize, scale=scale, laplacian=laplacian, clean=clean,
                              min_component_area=min_component_area, cache=cache, cache_dir=cache_dir)
         self.original = shape
@@ -107,7 +111,8 @@ class PreparedShape:
                 # The area comes from the cloud's Laplacian, which is the normalised cloud's up to
                 # the mass's factor scale² (robust_laplacian is scale-invariant, to 1e-14), so it is
                 # built once.
-                cloud_operators = laplacian_and_mass(centred, n_neighbors=self.cloud_neighbors)
+                cloud_operators = laplacian_and_mass(centred, n_neighbors=self.cloud_neighbors,
+                                                     cut_contacts=self.cloud_contacts)
                 scale = math.sqrt(float(cloud_operators[1].sum()))
             # A given scale keeps relative sizes: a partial shape prepared at its full shape's scale
             # keeps its area fraction, which the partial solve reads.
@@ -122,6 +127,8 @@ class PreparedShape:
         params: dict[str, Any] = {"laplacian": laplacian}
         if self.shape.faces is None and self.cloud_neighbors != CLOUD_NEIGHBORS:
             params["cloud_neighbors"] = self.cloud_neighbors  # the default's keys stay those cached before
+        if self.shape.faces is None and self.cloud_contacts:
+            params["cloud_contacts"] = 1
         self.key = cache_key("shape", self.shape.verts, self.shape.faces, params)
         self._operators: tuple[sp.csr_matrix, np.ndarray] | None = None
         if cloud_operators is not None:
@@ -129,15 +136,16 @@ class PreparedShape:
         self._bases: dict[str, Arrays] = {}
         self._memo: dict[tuple, Any] = {}
 
-    def with_cloud_neighbors(self, n: int) -> "PreparedShape":
-        """This shape prepared with an ``n``-neighbour point-cloud Laplacian: itself if it is a mesh
-        or already has it, else the point cloud prepared again with the same options (what a model
-        trained with ``n`` neighbours reads)."""
-        if self.faces is not None or int(n) == self.cloud_neighbors:
+    def with_cloud_laplacian(self, neighbors: int, contacts: bool = False) -> "PreparedShape":
+        """This shape prepared with a ``neighbors``-neighbour point-cloud Laplacian, its contacts
+        cut or not: itself if it is a mesh or already has it, else the point cloud prepared again
+        with the same options (what a model trained on such Laplacians reads)."""
+        if self.faces is not None or (int(neighbors), bool(contacts)) == (self.cloud_neighbors, self.cloud_contacts):
             return self
         with warnings.catch_warnings():  # what the repair did was said when it was first prepared
             warnings.simplefilter("ignore", ShapeWarning)
-            return PreparedShape(self.original, **self._options, cloud_neighbors=int(n))
+            return PreparedShape(self.original, **self._options, cloud_neighbors=int(neighbors),
+                                 cloud_contacts=bool(contacts))
 
     @classmethod
     def load(cls, path: str | os.PathLike, **kwargs: Any) -> "PreparedShape":
@@ -177,7 +185,8 @@ class PreparedShape:
     def operators(self) -> tuple[sp.csr_matrix, np.ndarray]:
         """Stiffness ``W`` ``[n, n]`` and lumped mass ``[n]`` of the normalised shape."""
         if self._operators is None:
-            self._operators = laplacian_and_mass(self.shape, laplacian=self.laplacian, n_neighbors=self.cloud_neighbors)
+            self._operators = laplacian_and_mass(self.shape, laplacian=self.laplacian, n_neighbors=self.cloud_neighbors,
+                                                 cut_contacts=self.cloud_contacts)
         return self._operators
 
     def check_k(self, k: int, what: str = "k") -> None:
@@ -456,7 +465,8 @@ def _solve(shape: PreparedShape, k: int, mass: str = "lumped", potential: np.nda
            workers: int | None = None) -> Arrays:
     """Solve ``k`` pairs of ``shape`` (no cache): what a forked child runs."""
     W, M = shape.operators() if mass == "lumped" else laplacian_and_mass(
-        shape.shape, laplacian=shape.laplacian, mass=mass, n_neighbors=shape.cloud_neighbors)
+        shape.shape, laplacian=shape.laplacian, mass=mass, n_neighbors=shape.cloud_neighbors,
+        cut_contacts=shape.cloud_contacts)
     lumped = M if isinstance(M, np.ndarray) else np.asarray(M.sum(1)).ravel()
     if potential is not None:
         # Hamiltonian basis (Choukroun et al. 2018): W + M diag(v), localising the basis where v is small.

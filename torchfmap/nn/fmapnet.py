@@ -76,6 +76,8 @@ class FMapNet(torch.nn.Module):
         cloud_neighbors: the neighbours per point of the point-cloud Laplacian in training
             (``data.cloud_neighbors``); :func:`torchfmap.match` prepares point clouds the same way
             for this model.
+        cloud_contacts: whether those Laplacians had their contacts cut (``data.cloud_contacts``,
+            :func:`torchfmap.contacts.cut_contacts`); :func:`torchfmap.match` does the same.
     """
 
     def __init__(self, input: str = "xyz", n_wks: int = 128, k_eig: int = 128, network: str = "diffusionnet",
@@ -83,7 +85,8 @@ class FMapNet(torch.nn.Module):
                  k: int = 50, lam: float = 1e-3, mask: str = "resolvent", w_bij: float = 1.0, w_orth: float = 1.0,
                  w_lap: float = 0.0, w_couple: float = 1.0, tau: float = 0.07, n_soft: int | None = None,
                  soft_chunk: int = 2048, up_axis: str = "z", lap_mask: str = "difference",
-                 w_partial_orth: float = 1.0, shapes: str = "mesh", cloud_neighbors: int = CLOUD_NEIGHBORS) -> None:
+                 w_partial_orth: float = 1.0, shapes: str = "mesh", cloud_neighbors: int = CLOUD_NEIGHBORS,
+                 cloud_contacts: bool = False) -> None:
         super().__init__()
         if k > k_eig:
             raise ValueError(f"k={k} functional-map size exceeds k_eig={k_eig} eigenpairs")
@@ -91,7 +94,7 @@ class FMapNet(torch.nn.Module):
             raise ValueError(f"unknown shapes {shapes!r} (expected 'mesh' or 'pointcloud')")
         self.config = dict(input=input, n_wks=int(n_wks), k_eig=int(k_eig), k=int(k), lam=float(lam), mask=mask,
                            tau=float(tau), n_soft=n_soft, soft_chunk=int(soft_chunk), up_axis=up_axis, shapes=shapes,
-                           cloud_neighbors=int(cloud_neighbors))
+                           cloud_neighbors=int(cloud_neighbors), cloud_contacts=bool(cloud_contacts))
         self.net = build_network(network, input_channels(input, n_wks), out_channels, width, n_blocks, dropout, n_layers)
         if lap_mask not in ("difference", "resolvent"):
             raise ValueError(f"unknown lap_mask {lap_mask!r} (expected 'difference' or 'resolvent')")

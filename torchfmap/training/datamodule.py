@@ -47,19 +47,21 @@ __all__ = ["PairDataModule", "PairDataset", "collate_pair", "prepare_shape", "sy
 
 # --------------------------------------------------------------------------------- precomputation
 def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None,
-                  full: str | None = None, cloud_neighbors: int | None = None) -> PreparedShape:
+                  full: str | None = None, cloud_neighbors: int | None = None,
+                  cloud_contacts: bool = False) -> PreparedShape:
     """Compute and cache everything training needs for the shape file ``path`` (idempotent):
     ``k_eig`` eigenpairs, the gradient operators and (if ``n_wks``) the WKS input, of the
     normalised shape (:class:`~torchfmap.prepared.PreparedShape`). ``full``: ``path`` is a part
     of this shape file, prepared at its scale and with its WKS energy grid
-    (:meth:`~torchfmap.prepared.PreparedShape.wks_input`). ``cloud_neighbors``: the point-cloud
-    Laplacian's neighbours (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
+    (:meth:`~torchfmap.prepared.PreparedShape.wks_input`). ``cloud_neighbors``, ``cloud_contacts``:
+    the point-cloud Laplacian's neighbours and whether its contacts are cut
+    (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         ref = None if full is None else PreparedShape(load_shape(full), cache_dir=directory,
-                                                      cloud_neighbors=cloud_neighbors)
+                                                      cloud_neighbors=cloud_neighbors, cloud_contacts=cloud_contacts)
         shape = PreparedShape(load_shape(path), cache_dir=directory, scale=None if ref is None else ref.scale,
-                              cloud_neighbors=cloud_neighbors)
+                              cloud_neighbors=cloud_neighbors, cloud_contacts=cloud_contacts)
         shape.basis_arrays(k_eig)
         shape.gradient_arrays()
         if n_wks:
@@ -79,7 +81,7 @@ def _prepare_star(args: tuple) -> str:
 
 def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None,
                  progress: bool = True, fulls: Mapping[str, str] | None = None,
-                 cloud_neighbors: int | None = None) -> None:
+                 cloud_neighbors: int | None = None, cloud_contacts: bool = False) -> None:
     """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1);
     ``fulls``: part path → the file of its full shape (see :func:`prepare_shape`)."""
     from tqdm.auto import tqdm
@@ -92,9 +94,9 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             ref = (PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory,
-                                 cloud_neighbors=cloud_neighbors) if p in fulls else None)
+                                 cloud_neighbors=cloud_neighbors, cloud_contacts=cloud_contacts) if p in fulls else None)
             shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale,
-                                  cloud_neighbors=cloud_neighbors)
+                                  cloud_neighbors=cloud_neighbors, cloud_contacts=cloud_contacts)
         return shape.in_cache(k_eig, gradients=True, wks=n_wks, reference=ref)
 
     todo = [p for p in paths if not cached(p)]
@@ -102,7 +104,7 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
         return
     desc = f"precomputing operators (k_eig={k_eig}{', wks' if n_wks else ''})"
     bar = tqdm(total=len(todo), desc=desc, disable=not progress, dynamic_ncols=True)
-    jobs = [(p, k_eig, n_wks, directory, fulls.get(p), cloud_neighbors) for p in todo]
+    jobs = [(p, k_eig, n_wks, directory, fulls.get(p), cloud_neighbors, cloud_contacts) for p in todo]
     if num_workers <= 1 or len(todo) == 1:
         for job in jobs:
             _prepare_star(job)
@@ -372,6 +374,8 @@ class PairDataModule(L.LightningDataModule):
             only (``"decimate+pointcloud"``), so that every training shape is a cloud.
         cloud_neighbors: neighbours per point of the point-cloud Laplacian, for the point clouds
             among the shapes (recorded in the model's checkpoint, so that matching reads the same).
+        cloud_contacts: cut the point clouds' Laplacian edges between surfaces that only touch
+            (:func:`~torchfmap.contacts.cut_contacts`; recorded in the checkpoint likewise).
         partial: kinds of :data:`~torchfmap.data.partial.PARTS` (learned partial matching): every
             training shape also gives one random part of each kind listed, a kind listed twice two
             different parts (as shapes ``<name>~<kind>``, ``<name>~<kind>2``, …,
@@ -401,6 +405,7 @@ class PairDataModule(L.LightningDataModule):
         discretizations: Sequence[str] = (),
         shapes_as: str | None = None,
         cloud_neighbors: int = CLOUD_NEIGHBORS,
+        cloud_contacts: bool = False,
         partial: Sequence[str] = (),
         full_pairs: bool = True,
         num_workers: int = 1,
@@ -426,7 +431,8 @@ class PairDataModule(L.LightningDataModule):
             raise ValueError("data.shapes_as replaces every shape with a point cloud; it combines only with point-cloud "
                              "discretizations, and not with partial")
         self.shapes_as = shapes_as
-        self.cloud_neighbors = int(cloud_neighbors)
+        self.cloud_neighbors, self.cloud_contacts = int(cloud_neighbors), bool(cloud_contacts)
+        self._cloud = dict(cloud_neighbors=self.cloud_neighbors, cloud_contacts=self.cloud_contacts)
         self.partial = list(partial or ())
         for kind in self.partial:
             check_part_kind(kind)
@@ -492,7 +498,7 @@ class PairDataModule(L.LightningDataModule):
             for j, kind in enumerate(self.partial):
                 fulls[str(part_file(ds.files[n], kind, self._part_seed(n, j))[0])] = str(ds.files[n])
         _prepare_all(paths + list(fulls), self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None,
-                     self.progress, fulls, self.cloud_neighbors)
+                     self.progress, fulls, self.cloud_neighbors, self.cloud_contacts)
 
     def _file(self, ds: ShapeDataset, name: str) -> Path:
         """The file a shape is read from: as given, or its ``shapes_as`` discretisation."""
@@ -512,12 +518,12 @@ class PairDataModule(L.LightningDataModule):
                 item = ds[name]
             else:  # its ground truth without reading the mesh it replaces
                 item = {"shape": load_shape(self._file(ds, name)), "corr": ds.corr(name)}
-            prepared[name] = PreparedShape(item["shape"], cloud_neighbors=self.cloud_neighbors)
+            prepared[name] = PreparedShape(item["shape"], **self._cloud)
             self.store[name] = self._load(prepared[name], item["corr"])
             for j, kind in enumerate(self.partial):
                 file, kept = part_file(ds.files[name], kind, self._part_seed(name, j))
                 corr = None if item["corr"] is None else part_ground_truth(item["corr"], kept, item["shape"].n_verts)
-                part = PreparedShape(load_shape(file), scale=prepared[name].scale, cloud_neighbors=self.cloud_neighbors)
+                part = PreparedShape(load_shape(file), scale=prepared[name].scale, **self._cloud)
                 repeat = self.partial[:j].count(kind)  # a kind listed again: another random part of it
                 key = f"{name}~{kind}" + (str(repeat + 1) if repeat else "")
                 self.store[key] = self._load(part, corr, full=prepared[name])
@@ -527,7 +533,7 @@ class PairDataModule(L.LightningDataModule):
             for kind in self.discretizations:
                 variants.append(f"{name}~{kind}")
                 variant = load_shape(discretization_file(ds.files[name], kind))
-                self.store[variants[-1]] = self._load(PreparedShape(variant, cloud_neighbors=self.cloud_neighbors), None)
+                self.store[variants[-1]] = self._load(PreparedShape(variant, **self._cloud), None)
         self.train_names += variants
         if self.partial:
             val_parts = [p for p, n in self.parts.items() if n in set(self.val_names)]

@@ -69,6 +69,7 @@ class FMapModule(FMapNet, L.LightningModule):
         w_partial_orth: float = 1.0,
         shapes: str = "mesh",
         cloud_neighbors: int = CLOUD_NEIGHBORS,
+        cloud_contacts: bool = False,
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
@@ -76,7 +77,8 @@ class FMapModule(FMapNet, L.LightningModule):
                          out_channels=out_channels, dropout=dropout, n_layers=n_layers, k=k, lam=lam, mask=mask,
                          w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, tau=tau, n_soft=n_soft,
                          soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask,
-                         w_partial_orth=w_partial_orth, shapes=shapes, cloud_neighbors=cloud_neighbors)
+                         w_partial_orth=w_partial_orth, shapes=shapes, cloud_neighbors=cloud_neighbors,
+                         cloud_contacts=cloud_contacts)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0

@@ -117,6 +117,7 @@ def build(cfg: Mapping[str, Any], out: str | os.PathLike):
     model_cfg.setdefault("up_axis", str(dm.augment.get("up_axis", "z")))
     model_cfg.setdefault("shapes", dm.shapes_as or "mesh")
     model_cfg.setdefault("cloud_neighbors", dm.cloud_neighbors)
+    model_cfg.setdefault("cloud_contacts", dm.cloud_contacts)
     module = FMapModule(**model_cfg)
 
     tcfg = {**_TRAINER_DEFAULTS, **cfg["trainer"]}

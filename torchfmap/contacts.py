@@ -1,0 +1,166 @@
+"""Contacts in point clouds: Laplacian edges that join two surfaces which only touch.
+
+Where a hand rests on a thigh, or two legs touch, the nearest neighbours of a point cloud reach
+across the gap, and the cloud's Laplacian (Sharp & Crane 2020, :func:`~torchfmap.operators.laplacian_and_mass`)
+diffuses heat straight from one part to the other: its eigenbasis, and every map read through
+it, then treats the two parts as glued. A mesh has no such edges. :func:`cut_contacts` removes
+the edges a learned detector marks as contacts.
+
+The detector is a gradient-boosted tree ensemble over 46 local-geometry features of each edge
+(:func:`edge_features`: principal-component shape of both ends' neighbourhoods at 8, 16 and 32
+neighbours, how far the edge leaves each end's tangent plane, how parallel the two normals are,
+the edge length against the local spacing), fitted on the FAUST_r training shapes (000–079) as
+point clouds, labelled from their meshes: an edge is a contact when the geodesic between its ends
+is more than :data:`CONTACT_RATIO` times their distance. It is shipped as plain arrays
+(``pretrained/contacts.npz``) and evaluated here with numpy; ``python -m
+torchfmap.training.contacts`` refits it (needs scikit-learn). On the test shapes (080–099) it
+finds 98 % of the contact edges and marks 5 % of the others (benchmarks/RESULTS.md).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.special import expit
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+__all__ = ["ContactDetector", "load_contact_detector", "edge_features", "cut_contacts", "CONTACT_RATIO",
+           "CONTACT_THRESHOLD"]
+
+#: an edge whose ends are more than this many times further apart along the surface than in space
+#: is a contact (the detector's training label)
+CONTACT_RATIO = 4.0
+#: probability above which an edge is cut: the detector's recall of 0.99 on its training edges
+CONTACT_THRESHOLD = 0.0138
+#: a piece the cuts leave with fewer than this share of the points gets its edges back (a finger
+#: hanging by a few edges is worse than a contact left in: one-off trials on FAUST_r, 2026-12-22)
+MIN_PIECE = 0.01
+_SCALES = (8, 16, 32)
+DEFAULT_DETECTOR = Path(__file__).resolve().parent / "pretrained" / "contacts.npz"
+
+
+@dataclass(frozen=True)
+class ContactDetector:
+    """A binary gradient-boosted tree ensemble as flat arrays (all trees' nodes concatenated).
+
+    Attributes:
+        feature, threshold, left, right, is_leaf, value: ``[n_nodes]`` per node: the feature it
+            splits on, ``x[feature] <= threshold`` goes ``left`` (global node ids), the leaf's
+            additive value (log-odds).
+        roots: ``[n_trees]`` the root node of each tree; baseline: the log-odds before any tree.
+    """
+
+    feature: np.ndarray
+    threshold: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    is_leaf: np.ndarray
+    value: np.ndarray
+    roots: np.ndarray
+    baseline: float
+
+    def probability(self, features: np.ndarray) -> np.ndarray:
+        """``[E]`` probability that each edge is a contact, from its ``[E, 46]`` :func:`edge_features`."""
+        x = np.asarray(features, dtype=np.float64)
+        node = np.broadcast_to(self.roots, (x.shape[0], self.roots.size)).copy()  # [E, T]
+        rows = np.arange(x.shape[0])[:, None]
+        for _ in range(64):  # deeper than any tree: 63 leaves
+            inner = ~self.is_leaf[node]
+            if not inner.any():
+                break
+            go_left = x[rows, self.feature[node]] <= self.threshold[node]
+            node = np.where(inner, np.where(go_left, self.left[node], self.right[node]), node)
+        logit = self.baseline + self.value[node].sum(1)
+        return expit(logit)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the arrays to ``path`` (``.npz``), atomically."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(tmp, feature=self.feature, threshold=self.threshold, left=self.left, right=self.right,
+                            is_leaf=self.is_leaf, value=self.value, roots=self.roots, baseline=np.float64(self.baseline))
+        os.replace(tmp, path)
+
+
+def load_contact_detector(path: str | os.PathLike | None = None) -> ContactDetector:
+    """The shipped detector, or the one saved at ``path`` by :meth:`ContactDetector.save`."""
+    with np.load(DEFAULT_DETECTOR if path is None else path) as z:
+        return ContactDetector(z["feature"].astype(np.int64), z["threshold"].astype(np.float64),
+                               z["left"].astype(np.int64), z["right"].astype(np.int64), z["is_leaf"].astype(bool),
+                               z["value"].astype(np.float64), z["roots"].astype(np.int64), float(z["baseline"]))
+
+
+def _point_features(points: np.ndarray) -> dict[str, np.ndarray]:
+    """Per point, at each of :data:`_SCALES` neighbours: the normal, the principal variances'
+    shares, the spread of the neighbours off the tangent plane, the neighbourhood's offset from
+    the point and its radius (all lengths over the local spacing or the radius: scale-free)."""
+    dist, nbr = cKDTree(points).query(points, max(_SCALES) + 1)
+    spacing = np.maximum(dist[:, 1:5].mean(1), 1e-12)
+    out = {"spacing": spacing}
+    for k in _SCALES:
+        nb = points[nbr[:, : k + 1]]
+        centre = nb.mean(1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", nb - centre, nb - centre) / (k + 1)
+        var, vec = np.linalg.eigh(cov)
+        var = np.maximum(var, 1e-30)
+        normal = vec[:, :, 0]
+        radius = np.maximum(dist[:, k], 1e-12)
+        height = np.einsum("nki,ni->nk", points[nbr[:, 1 : k + 1]] - points[:, None], normal)
+        out[f"n{k}"] = normal
+        out[f"l0_{k}"] = var[:, 0] / var.sum(1)
+        out[f"l1_{k}"] = var[:, 1] / var.sum(1)
+        out[f"hstd_{k}"] = height.std(1) / radius
+        out[f"hbi_{k}"] = (np.abs(height) > 0.3 * radius[:, None]).mean(1)
+        out[f"off_{k}"] = np.linalg.norm(centre[:, 0] - points, axis=1) / radius
+        out[f"r_{k}"] = radius / spacing
+    return out
+
+
+def edge_features(points: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``[E, 46]`` float32 features of the edges ``rows[e]``–``cols[e]`` of a cloud ``[n, 3]``.
+
+    Symmetric in the two ends (each per-point quantity enters as its min and max over them) and
+    free of position, rotation and scale, except through the neighbour counts."""
+    points = np.asarray(points, dtype=np.float64)
+    pf = _point_features(points)
+    e = points[cols] - points[rows]
+    length = np.linalg.norm(e, axis=1)
+    unit = e / np.maximum(length, 1e-12)[:, None]
+    feats = [length / np.sqrt(pf["spacing"][rows] * pf["spacing"][cols])]
+    for k in _SCALES:
+        n = pf[f"n{k}"]
+        a, b = np.abs((n[rows] * unit).sum(1)), np.abs((n[cols] * unit).sum(1))
+        feats += [np.minimum(a, b), np.maximum(a, b), np.abs((n[rows] * n[cols]).sum(1))]
+        for key in ("l0", "l1", "hstd", "hbi", "off", "r"):
+            x, y = pf[f"{key}_{k}"][rows], pf[f"{key}_{k}"][cols]
+            feats += [np.minimum(x, y), np.maximum(x, y)]
+    return np.stack(feats, 1).astype(np.float32)
+
+
+def cut_contacts(points: np.ndarray, stiffness: sp.spmatrix, *, detector: ContactDetector | None = None,
+                 threshold: float = CONTACT_THRESHOLD) -> tuple[sp.csr_matrix, int]:
+    """The stiffness ``[n, n]`` (positive semi-definite, rows summing to zero) of a point cloud
+    ``[n, 3]`` with its contact edges removed, and how many were removed.
+
+    A piece the cuts would separate with fewer than :data:`MIN_PIECE` of the points keeps all its
+    edges. Masses are left as they are.
+    """
+    L = sp.coo_matrix(stiffness)
+    upper = L.row < L.col
+    rows, cols, w = L.row[upper], L.col[upper], -L.data[upper]
+    n = L.shape[0]
+    if rows.size == 0:
+        return sp.csr_matrix(stiffness), 0
+    p = (load_contact_detector() if detector is None else detector).probability(edge_features(points, rows, cols))
+    cut = p > threshold
+    kept = sp.coo_matrix((np.ones(int((~cut).sum())), (rows[~cut], cols[~cut])), shape=(n, n))
+    _, label = connected_components(kept, directed=False)
+    small = np.bincount(label)[label] < MIN_PIECE * n
+    cut &= ~(small[rows] | small[cols])
+    W = sp.coo_matrix((w[~cut], (rows[~cut], cols[~cut])), shape=(n, n)).tocsr()
+    W = W + W.T
+    return (sp.diags(np.asarray(W.sum(1)).ravel()) - W).tocsr(), int(cut.sum())
