@@ -6,10 +6,11 @@ did not train for.
         [--model pretrained] [--shapes 80-99] [--out runs/bench/adaptation.jsonl] [--png docs/adaptation.png]
 
 Sets: ``faust``: every ``--every``-th of the 380 ordered FAUST_r test pairs of 080–099 (``--limit``
-of them; ``--shapes 0-79``: of the training shapes' pairs instead); ``pointcloud``: the same pairs as face-less point clouds (the FAUST_r vertices; the
-model was trained on meshes); ``decimated_pointcloud``: the same pairs as the vertices of their meshes
-decimated to half the faces (``torchfmap.data.remesh_with_correspondence(shape, corr, "decimate")``: unevenly spread
-points, denser where the surface curves, as scanners' are), ground truth moved to the nearest
+of them; ``--shapes 0-79``: of the training shapes' pairs instead); ``pointcloud``: the same pairs
+as face-less point clouds (the FAUST_r vertices; the model was trained on meshes);
+``decimated_pointcloud``: the same pairs as the vertices of their meshes decimated to half the faces
+(``torchfmap.data.remesh_with_correspondence(shape, corr, "decimate")``: unevenly spread points,
+denser where the surface curves, as scanners' are), ground truth moved to the nearest
 vertex, errors on the decimated target mesh; ``synthetic``: consecutive pairs of 12 generated bodies
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
 ``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps)`` (ZoomOut to 200 both

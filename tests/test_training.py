@@ -139,15 +139,19 @@ def test_point_clouds_also_train_on_their_decimated_meshes_vertices(tmp_cache):
 def test_checkpoints_say_what_the_model_was_trained_on(tmp_cache, tmp_path):
     """``shapes`` in a checkpoint: a point-cloud run's model is not trilaterated between point
     clouds by the matcher (:func:`torchfmap.match`); a mesh run's is. ``cloud_neighbors``: the
-    point-cloud Laplacian the run trained on, which the matcher then prepares point clouds with."""
+    point-cloud Laplacian the run trained on, which the matcher then prepares point clouds with;
+    ``cloud_contacts`` likewise."""
     from torchfmap.frozen import load_frozen
     from torchfmap.learned import load_model
 
-    run = fit(smoke_config("trainer.max_steps=2", "data.shapes_as=pointcloud", "data.cloud_neighbors=12"),
-              out=tmp_path / "pc", quiet=True)
+    run = fit(smoke_config("trainer.max_steps=2", "data.shapes_as=pointcloud", "data.cloud_neighbors=12",
+                           "data.cloud_contacts=true"), out=tmp_path / "pc", quiet=True)
     assert load_model(run["last_ckpt"]).config["shapes"] == "pointcloud"
     assert load_model(run["last_ckpt"]).config["cloud_neighbors"] == 12
     assert load_frozen(run["last_ckpt"]).config["cloud_neighbors"] == 12
+    assert load_model(run["last_ckpt"]).config["cloud_contacts"] is True
+    assert load_frozen(run["last_ckpt"]).config["cloud_contacts"] is True
+    assert load_frozen("pretrained").config["cloud_contacts"] is False  # older checkpoints: off
     assert FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8).config["shapes"] == "mesh"
     with pytest.raises(ValueError, match="unknown shapes 'points'"):
         FMapModule(k_eig=24, k=8, shapes="points")

@@ -21,6 +21,7 @@ _EXPORTS = {
     "Shape": "shape", "ShapeError": "errors", "load_shape": "shape", "save_shape": "shape", "validate_shape": "shape",
     "clean_shape": "shape", "CleanedShape": "shape", "ShapeWarning": "shape",
     "cotan_stiffness": "operators", "mass_matrix": "operators", "laplacian_and_mass": "operators",
+    "cut_contacts": "contacts",
     "PreparedShape": "prepared", "prepare": "prepared", "compute_basis": "prepared", "compute_bases": "prepared",
     "diffusion_operators": "prepared", "landmark_vertices": "prepared",
     "SpectralBasis": "spectral", "project": "spectral", "reconstruct": "spectral",

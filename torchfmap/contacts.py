@@ -10,11 +10,13 @@ The detector is a gradient-boosted tree ensemble over 46 local-geometry features
 (:func:`edge_features`: principal-component shape of both ends' neighbourhoods at 8, 16 and 32
 neighbours, how far the edge leaves each end's tangent plane, how parallel the two normals are,
 the edge length against the local spacing), fitted on the FAUST_r training shapes (000–079) as
-point clouds, labelled from their meshes: an edge is a contact when the geodesic between its ends
-is more than :data:`CONTACT_RATIO` times their distance. It is shipped as plain arrays
+point clouds (their vertices, and their decimations' vertices: unevenly spread), labelled from
+their meshes: an edge is a contact when the geodesic between its ends is more than
+:data:`CONTACT_RATIO` times their distance. It is shipped as plain arrays
 (``pretrained/contacts.npz``) and evaluated here with numpy; ``python -m
-torchfmap.training.contacts`` refits it (needs scikit-learn). On the test shapes (080–099) it
-finds 98 % of the contact edges and marks 5 % of the others (benchmarks/RESULTS.md).
+torchfmap.training.contacts`` refits it (needs scikit-learn). On every other test shape
+(080–098), at :data:`CONTACT_THRESHOLD`, it finds 99.7 % of the contact edges and marks 12 % of
+the others on the vertices as clouds, 97 % and 14 % on the decimated ones (benchmarks/RESULTS.md).
 """
 from __future__ import annotations
 
@@ -82,7 +84,8 @@ class ContactDetector:
         path = Path(path)
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez_compressed(tmp, feature=self.feature, threshold=self.threshold, left=self.left, right=self.right,
-                            is_leaf=self.is_leaf, value=self.value, roots=self.roots, baseline=np.float64(self.baseline))
+                            is_leaf=self.is_leaf, value=self.value, roots=self.roots,
+                            baseline=np.float64(self.baseline))
         os.replace(tmp, path)
 
 

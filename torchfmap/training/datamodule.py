@@ -93,10 +93,10 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
     def cached(p: str) -> bool:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            ref = (PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory,
-                                 cloud_neighbors=cloud_neighbors, cloud_contacts=cloud_contacts) if p in fulls else None)
-            shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale,
-                                  cloud_neighbors=cloud_neighbors, cloud_contacts=cloud_contacts)
+            cloud = dict(cloud_neighbors=cloud_neighbors, cloud_contacts=cloud_contacts)
+            ref = (PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory, **cloud)
+                   if p in fulls else None)
+            shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale, **cloud)
         return shape.in_cache(k_eig, gradients=True, wks=n_wks, reference=ref)
 
     todo = [p for p in paths if not cached(p)]
