@@ -94,6 +94,17 @@ def test_prepared_clouds_are_keyed_by_the_cut():
     assert cut.operators()[0].nnz < plain.operators()[0].nnz
 
 
+def test_a_refitted_detector_changes_the_cache_key(tmp_path: Path, monkeypatch):
+    import torchfmap.contacts as contacts
+
+    points, _ = _two_sheets(1.0, n=12)
+    before = PreparedShape(tfm.Shape(points, None), cache=False, cloud_contacts=True).key
+    other = tmp_path / "other.npz"
+    other.write_bytes(contacts.DEFAULT_DETECTOR.read_bytes() + b"\0")  # another file, another digest
+    monkeypatch.setattr(contacts, "DEFAULT_DETECTOR", other)
+    assert PreparedShape(tfm.Shape(points, None), cache=False, cloud_contacts=True).key != before
+
+
 def test_fitted_detector_reproduces_the_classifier():
     pytest.importorskip("sklearn")
     from sklearn.ensemble import HistGradientBoostingClassifier

@@ -20,6 +20,7 @@ the others on the vertices as clouds, 97 % and 14 % on the decimated ones (bench
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,8 +31,8 @@ from scipy.special import expit
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["ContactDetector", "load_contact_detector", "edge_features", "cut_contacts", "CONTACT_RATIO",
-           "CONTACT_THRESHOLD"]
+__all__ = ["ContactDetector", "load_contact_detector", "detector_digest", "edge_features", "cut_contacts",
+           "CONTACT_RATIO", "CONTACT_THRESHOLD"]
 
 #: an edge whose ends are more than this many times further apart along the surface than in space
 #: is a contact (the detector's training label)
@@ -87,6 +88,12 @@ class ContactDetector:
                             is_leaf=self.is_leaf, value=self.value, roots=self.roots,
                             baseline=np.float64(self.baseline))
         os.replace(tmp, path)
+
+
+def detector_digest(path: str | os.PathLike | None = None) -> str:
+    """A short digest of the shipped detector's file (or ``path``'s): what cached operators cut by
+    it are keyed with, so that a refitted detector is never read through stale caches."""
+    return hashlib.sha1(Path(DEFAULT_DETECTOR if path is None else path).read_bytes()).hexdigest()[:12]
 
 
 def load_contact_detector(path: str | os.PathLike | None = None) -> ContactDetector:

@@ -128,7 +128,9 @@ class PreparedShape:
         if self.shape.faces is None and self.cloud_neighbors != CLOUD_NEIGHBORS:
             params["cloud_neighbors"] = self.cloud_neighbors  # the default's keys stay those cached before
         if self.shape.faces is None and self.cloud_contacts:
-            params["cloud_contacts"] = 1
+            from .contacts import CONTACT_THRESHOLD, detector_digest
+
+            params["cloud_contacts"] = f"{detector_digest()}@{CONTACT_THRESHOLD}"
         self.key = cache_key("shape", self.shape.verts, self.shape.faces, params)
         self._operators: tuple[sp.csr_matrix, np.ndarray] | None = None
         if cloud_operators is not None:
