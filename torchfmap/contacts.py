@@ -17,6 +17,11 @@ their meshes: an edge is a contact when the geodesic between its ends is more th
 torchfmap.training.contacts`` refits it (needs scikit-learn). On every other test shape
 (080–098), at :data:`CONTACT_THRESHOLD`, it finds 99.7 % of the contact edges and marks 12 % of
 the others on the vertices as clouds, 97 % and 14 % on the decimated ones (benchmarks/RESULTS.md).
+
+The cut is off by default (``cloud_contacts`` of :class:`~torchfmap.PreparedShape` and of the
+training data): a point-cloud model trained on cut Laplacians measured worse than the shipped one
+(FAUST_r, 38 test pairs: 2.74 against 2.56), gaining on the touching shapes and losing on others
+through the edges marked falsely.
 """
 from __future__ import annotations
 
