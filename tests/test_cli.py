@@ -232,7 +232,8 @@ def test_model_options_reach_the_matcher(pair_files, tmp_path, capsys, monkeypat
     frozen = {}
 
     def fake_frozen(name):
-        return frozen.setdefault(name, types.SimpleNamespace(name=f"frozen {name}", config={"cloud_neighbors": 30}))
+        config = {"cloud_neighbors": 30, "cloud_contacts": False}
+        return frozen.setdefault(name, types.SimpleNamespace(name=f"frozen {name}", config=config))
 
     monkeypatch.setattr(torchfmap.frozen, "load_frozen", fake_frozen)
     out = tmp_path / "m.txt"
