@@ -23,7 +23,7 @@ from scipy.sparse.csgraph import dijkstra
 from tqdm.auto import tqdm
 
 from ..contacts import CONTACT_RATIO, ContactDetector, edge_features
-from ..operators import CLOUD_NEIGHBORS
+from ..operators import CLOUD_NEIGHBORS, laplacian_and_mass
 from ..errors import ShapeError
 from ..shape import Shape, load_shape
 
@@ -47,10 +47,8 @@ def contact_labels(mesh: Shape, rows: np.ndarray, cols: np.ndarray, chunk: int =
 
 
 def cloud_edges(points: np.ndarray, n_neighbors: int = CLOUD_NEIGHBORS) -> tuple[np.ndarray, np.ndarray]:
-    """The edges ``(rows, cols)``, ``rows < cols``, of a cloud's robust Laplacian (centred points)."""
-    import robust_laplacian
-
-    L = sp.triu(robust_laplacian.point_cloud_laplacian(points - points.mean(0), n_neighbors=n_neighbors)[0], 1).tocoo()
+    """The edges ``(rows, cols)``, ``rows < cols``, of a cloud's Laplacian (:func:`~torchfmap.laplacian_and_mass`)."""
+    L = sp.triu(laplacian_and_mass(Shape(points, None), n_neighbors=n_neighbors)[0], 1).tocoo()
     return L.row.astype(np.int64), L.col.astype(np.int64)
 
 
