@@ -25,9 +25,7 @@ def _two_sheets(gap: float, n: int = 30, seed: int = 0) -> tuple[np.ndarray, int
 
 
 def _cloud_stiffness(points: np.ndarray) -> sp.csr_matrix:
-    import robust_laplacian
-
-    return sp.csr_matrix(robust_laplacian.point_cloud_laplacian(points - points.mean(0), n_neighbors=10)[0])
+    return laplacian_and_mass(tfm.Shape(points, None), n_neighbors=10)[0]
 
 
 def test_detector_sums_its_trees_log_odds(tmp_path: Path):
@@ -121,20 +119,20 @@ def test_fitted_detector_reproduces_the_classifier():
 
 
 def test_shipped_detector_on_a_held_out_shape(faust_dir: Path):
-    """tr_reg_097 (arms against the body; not among the detector's training shapes) as a cloud:
-    the detector finds 98.7 % of the edges its mesh says are contacts and marks 13.8 % of the
-    others (measured); the cut, which gives pieces too small to stand alone (fingers) their edges
-    back, removes 69 % of the contacts."""
+    """tr_reg_097 (arms against the body; not among the detector's training shapes) as a cloud,
+    through the 10-neighbour Laplacian the point-cloud model reads: the detector marks 99.4 % of the
+    edges its mesh says are contacts and 10.9 % of the others (measured); the cut, which gives
+    pieces too small to stand alone (fingers) their edges back, removes 47 % and 6 %."""
     from torchfmap.contacts import CONTACT_THRESHOLD
     from torchfmap.training.contacts import cloud_edges, contact_labels
 
     mesh = tfm.load_shape(faust_dir / "off" / "tr_reg_097.off")
     points = mesh.verts - mesh.verts.mean(0)
-    rows, cols = cloud_edges(points)
+    rows, cols = cloud_edges(points, n_neighbors=10)  # the edges of _cloud_stiffness
     contact = contact_labels(mesh, rows, cols)
     assert contact.sum() > 500  # the shape has contacts to find
     marked = load_contact_detector().probability(edge_features(points, rows, cols)) > CONTACT_THRESHOLD
     assert marked[contact].mean() > 0.95 and marked[~contact].mean() < 0.2
     W, _ = cut_contacts(points, _cloud_stiffness(mesh.verts))
     removed = np.asarray(W[rows, cols]).ravel() == 0
-    assert removed[contact].mean() > 0.6 and removed[~contact].mean() < 0.2
+    assert removed[contact].mean() > 0.4 and removed[~contact].mean() < 0.1

@@ -14,9 +14,10 @@ point clouds (their vertices, and their decimations' vertices: unevenly spread),
 their meshes: an edge is a contact when the geodesic between its ends is more than
 :data:`CONTACT_RATIO` times their distance. It is shipped as plain arrays
 (``pretrained/contacts.npz``) and evaluated here with numpy; ``python -m
-torchfmap.training.contacts`` refits it (needs scikit-learn). On every other test shape
-(080–098), at :data:`CONTACT_THRESHOLD`, it finds 99.7 % of the contact edges and marks 12 % of
-the others on the vertices as clouds, 97 % and 14 % on the decimated ones (benchmarks/RESULTS.md).
+torchfmap.training.contacts`` refits it (needs scikit-learn; the shipped one was fitted on the
+edges of 30-neighbour Laplacians). On the 10-neighbour Laplacian of the held-out tr_reg_097, at
+:data:`CONTACT_THRESHOLD`, it marks 99.4 % of the contact edges and 10.9 % of the others; after
+the cut has given small pieces their edges back, 47 % and 6 % are removed (benchmarks/RESULTS.md).
 
 The cut is off by default (``cloud_contacts`` of :class:`~torchfmap.PreparedShape` and of the
 training data): a point-cloud model trained on cut Laplacians measured worse than the shipped one
