@@ -52,6 +52,39 @@ def test_remesh_with_correspondence_carries_the_ground_truth(make_bumpy_sphere):
         remesh_with_correspondence(s, corr, "voxel")
 
 
+def test_remesh_manifold_retries_nearby_face_counts(make_bumpy_sphere, monkeypatch):
+    import importlib
+
+    rm = importlib.import_module("torchfmap.data.remesh")  # the package's ``remesh`` is the function
+    s, asked = make_bumpy_sphere(2), []
+
+    def flaky(shape, kind, fraction=0.5):
+        asked.append(round(fraction, 6))
+        if fraction == 0.5 or kind == "subdivide":
+            raise tfm.ShapeError(f"{kind} at {fraction}: non-manifold edge")
+        return shape
+
+    monkeypatch.setattr(rm, "remesh", flaky)
+    assert rm.remesh_manifold(s, "decimate") is s and asked == [0.5, 0.48]
+    asked.clear()
+    with pytest.raises(tfm.ShapeError, match="subdivide at 0.5"):  # nothing to retry: the first error
+        rm.remesh_manifold(s, "subdivide")
+    assert asked == [0.5]
+
+
+def test_remesh_manifold_decimates_faust_021(faust_dir: Path):
+    """FAUST_r 021 at exactly half its faces comes out with a non-manifold edge."""
+    pytest.importorskip("fast_simplification")
+    from torchfmap.data.remesh import remesh_manifold
+
+    s = tfm.load_shape(faust_dir / "off" / "tr_reg_021.off")
+    with pytest.raises(tfm.ShapeError):
+        remesh(s, "decimate")
+    d = remesh_manifold(s, "decimate")
+    validate_shape(d)
+    assert 0.4 * s.faces.shape[0] < d.faces.shape[0] < 0.6 * s.faces.shape[0]
+
+
 def test_remesh_rejects_unknown_kind(make_bumpy_sphere):
     with pytest.raises(ValueError, match="unknown remeshing 'voxel'"):
         remesh(make_bumpy_sphere(1), "voxel")

@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 
 from ..shape import Shape, ShapeError, validate_shape
 
-__all__ = ["decimate", "collapse", "subdivide", "remesh", "remesh_with_correspondence", "transfer_correspondence",
+__all__ = ["decimate", "collapse", "subdivide", "remesh", "remesh_manifold", "remesh_with_correspondence", "transfer_correspondence",
            "ground_truth_offset", "REMESH_KINDS"]
 
 #: Remeshing recipes understood by :func:`remesh`.
@@ -89,6 +89,24 @@ def remesh(shape: Shape, kind: str, fraction: float = 0.5) -> Shape:
     if kind == "subdivide":
         return subdivide(shape)
     raise ValueError(f"unknown remeshing {kind!r} (expected one of {', '.join(REMESH_KINDS)})")
+
+
+#: face fractions :func:`remesh_manifold` tries, in order, around the asked-for one
+NEARBY_FRACTIONS = (1.0, 0.96, 1.04, 0.9, 1.1)
+
+
+def remesh_manifold(shape: Shape, kind: str, fraction: float = 0.5) -> Shape:
+    """:func:`remesh`, retried at slightly other face counts (``fraction`` times
+    :data:`NEARBY_FRACTIONS`) when a decimation comes out with a non-manifold edge: quadric
+    decimation now and then leaves one (FAUST_r 021 at half the faces), a slightly different face
+    count does not. Raises the first attempt's :class:`ShapeError` when every count fails."""
+    first = None
+    for factor in NEARBY_FRACTIONS if "decimate" in kind else (1.0,):
+        try:
+            return remesh(shape, kind, fraction * factor)
+        except ShapeError as exc:
+            first = first or exc
+    raise first
 
 
 def transfer_correspondence(old: Shape, corr: np.ndarray, new: Shape) -> np.ndarray:

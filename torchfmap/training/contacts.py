@@ -24,7 +24,6 @@ from tqdm.auto import tqdm
 
 from ..contacts import CONTACT_RATIO, ContactDetector, edge_features
 from ..operators import CLOUD_NEIGHBORS, laplacian_and_mass
-from ..errors import ShapeError
 from ..shape import Shape, load_shape
 
 
@@ -54,16 +53,12 @@ def cloud_edges(points: np.ndarray, n_neighbors: int = CLOUD_NEIGHBORS) -> tuple
 
 def edge_dataset(meshes: list[Shape], n_neighbors: int = CLOUD_NEIGHBORS) -> tuple[np.ndarray, np.ndarray]:
     """Features ``[E, 46]`` and labels ``[E]`` of the Laplacian edges of every mesh's vertices and
-    of its decimation's (where that is a manifold mesh), as clouds."""
-    from ..data.remesh import remesh
+    of its decimation's (:func:`~torchfmap.data.remesh.remesh_manifold`), as clouds."""
+    from ..data.remesh import remesh_manifold
 
     X, Y = [], []
     for mesh in tqdm(meshes, desc="contact edges"):
-        try:
-            clouds = [mesh, remesh(mesh, "decimate")]
-        except ShapeError:  # a decimation with a non-manifold edge: the vertices alone
-            clouds = [mesh]
-        for m in clouds:
+        for m in (mesh, remesh_manifold(mesh, "decimate")):
             points = m.verts - m.verts.mean(0)
             rows, cols = cloud_edges(points, n_neighbors)
             X.append(edge_features(points, rows, cols))

@@ -157,8 +157,7 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
     decimation to half the faces, midpoint subdivision, both, or the vertices alone as a point
     cloud), generated once into ``cache_dir()/discretizations`` (keyed by the file's content,
     written atomically) and reused."""
-    from ..data.remesh import remesh
-    from ..errors import ShapeError
+    from ..data.remesh import remesh_manifold
     from ..shape import Shape, save_shape
 
     _check_discretization(kind)
@@ -169,17 +168,7 @@ def discretization_file(path: str | os.PathLike, kind: str) -> Path:
         if kind == "pointcloud":
             new = Shape(shape.verts, None, name=shape.name)
         else:
-            mesh_kind = kind.removesuffix("+pointcloud")
-            # Quadric decimation now and then leaves a non-manifold edge (FAUST_r 021 at half the
-            # faces); a slightly different face count does not.
-            for fraction in (0.5, 0.48, 0.52, 0.45, 0.55):
-                try:
-                    new = remesh(shape, mesh_kind, fraction)
-                    break
-                except ShapeError as exc:
-                    error = exc
-            else:
-                raise error
+            new = remesh_manifold(shape, kind.removesuffix("+pointcloud"))
             if _is_cloud(kind):
                 new = Shape(new.verts, None, name=shape.name)
         save_shape(new, out)
