@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from scipy.special import expit
 
 import torchfmap as tfm
-from torchfmap.contacts import ContactDetector, cut_contacts, edge_features, load_contact_detector
+from torchfmap.contacts import ContactDetector, cut_contacts, cut_edges, edge_features, load_contact_detector, upper_edges
 from torchfmap.operators import laplacian_and_mass
 from torchfmap.prepared import PreparedShape
 
@@ -72,6 +72,21 @@ def test_pieces_too_small_to_stand_alone_keep_their_edges():
     assert n_cut == 0 and abs(W - L).max() < 1e-12  # each lone point would be a piece: nothing is cut
 
 
+def test_cut_edges_removes_a_bridge_but_not_a_lone_vertex():
+    """A path of 200 vertices: cutting its middle edge leaves two halves of 100, both large
+    enough to stand alone; cutting the first edge would leave vertex 0 alone (0.5 % < 1 %)."""
+    n = 200
+    W = sp.diags([np.ones(n - 1)], [1], shape=(n, n))
+    L = (sp.diags(np.asarray((W + W.T).sum(1)).ravel()) - W - W.T).tocsr()
+    rows, cols, w = upper_edges(L)
+    assert (cols == rows + 1).all() and (w == 1).all()
+    marked = np.isin(rows, [0, n // 2])
+    cut, removed = cut_edges(L, marked)
+    assert removed.tolist() == (rows == n // 2).tolist()
+    assert cut[n // 2, n // 2 + 1] == 0 and cut[0, 1] == -1
+    np.testing.assert_allclose(np.asarray(cut.sum(1)).ravel(), 0, atol=1e-12)
+
+
 def test_only_point_clouds_are_cut(make_bumpy_sphere):
     mesh = make_bumpy_sphere(2)
     for a, b in zip(laplacian_and_mass(mesh), laplacian_and_mass(mesh, cut_contacts=True)):
@@ -120,9 +135,9 @@ def test_fitted_detector_reproduces_the_classifier():
 
 def test_shipped_detector_on_a_held_out_shape(faust_dir: Path):
     """tr_reg_097 (arms against the body; not among the detector's training shapes) as a cloud,
-    through the 10-neighbour Laplacian the point-cloud model reads: the detector marks 99.4 % of the
-    edges its mesh says are contacts and 10.9 % of the others (measured); the cut, which gives
-    pieces too small to stand alone (fingers) their edges back, removes 47 % and 6 %."""
+    through the 10-neighbour Laplacian the point-cloud model reads: the detector marks 98.6 % of the
+    edges its mesh says are contacts and 5.5 % of the others (measured); the cut, which gives
+    pieces too small to stand alone (fingers) their edges back, removes 66 % and 3.7 %."""
     from torchfmap.contacts import CONTACT_THRESHOLD
     from torchfmap.training.contacts import cloud_edges, contact_labels
 
@@ -132,7 +147,7 @@ def test_shipped_detector_on_a_held_out_shape(faust_dir: Path):
     contact = contact_labels(mesh, rows, cols)
     assert contact.sum() > 500  # the shape has contacts to find
     marked = load_contact_detector().probability(edge_features(points, rows, cols)) > CONTACT_THRESHOLD
-    assert marked[contact].mean() > 0.95 and marked[~contact].mean() < 0.2
+    assert marked[contact].mean() > 0.95 and marked[~contact].mean() < 0.1
     W, _ = cut_contacts(points, _cloud_stiffness(mesh.verts))
     removed = np.asarray(W[rows, cols]).ravel() == 0
-    assert removed[contact].mean() > 0.4 and removed[~contact].mean() < 0.1
+    assert removed[contact].mean() > 0.55 and removed[~contact].mean() < 0.06

@@ -14,15 +14,15 @@ point clouds (their vertices, and their decimations' vertices: unevenly spread),
 their meshes: an edge is a contact when the geodesic between its ends is more than
 :data:`CONTACT_RATIO` times their distance. It is shipped as plain arrays
 (``pretrained/contacts.npz``) and evaluated here with numpy; ``python -m
-torchfmap.training.contacts`` refits it (needs scikit-learn; the shipped one was fitted on the
-edges of 30-neighbour Laplacians). On the 10-neighbour Laplacian of the held-out tr_reg_097, at
-:data:`CONTACT_THRESHOLD`, it marks 99.4 % of the contact edges and 10.9 % of the others; after
-the cut has given small pieces their edges back, 47 % and 6 % are removed (benchmarks/RESULTS.md).
+torchfmap.training.contacts`` refits it (needs scikit-learn), on the edges of the 10-neighbour
+Laplacians the shipped point-cloud model reads. On the held-out tr_reg_097 it marks 98.6 % of the
+contact edges and 5.5 % of the others at :data:`CONTACT_THRESHOLD`; after the cut has given small
+pieces their edges back, 66 % and 3.7 % are removed (benchmarks/RESULTS.md).
 
-The cut is off by default (``cloud_contacts`` of :class:`~torchfmap.PreparedShape` and of the
-training data): a point-cloud model trained on cut Laplacians measured worse than the shipped one
-(FAUST_r, 38 test pairs: 2.74 against 2.56), gaining on the touching shapes and losing on others
-through the edges marked falsely.
+The cut is an option (``cloud_contacts`` of :class:`~torchfmap.PreparedShape` and of the training
+data), which a model records: the shipped point-cloud model reads cut Laplacians, and
+:func:`~torchfmap.match` then refines its maps in the uncut bases
+(:data:`~torchfmap.defaults.CUT_CLOUD_REZOOM_FROM`). Other point clouds are prepared uncut.
 """
 from __future__ import annotations
 
@@ -37,14 +37,18 @@ from scipy.special import expit
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["ContactDetector", "load_contact_detector", "detector_digest", "edge_features", "cut_contacts",
-           "CONTACT_RATIO", "CONTACT_THRESHOLD"]
+__all__ = ["ContactDetector", "load_contact_detector", "detector_digest", "edge_features", "upper_edges", "cut_edges",
+           "cut_contacts", "CONTACT_RATIO", "CONTACT_THRESHOLD"]
 
 #: an edge whose ends are more than this many times further apart along the surface than in space
 #: is a contact (the detector's training label)
 CONTACT_RATIO = 4.0
-#: probability above which an edge is cut: the detector's recall of 0.99 on its training edges
-CONTACT_THRESHOLD = 0.0138
+#: probability above which an edge is cut. The cut whose cloud Laplacian comes closest to the mesh's
+#: (the share of the mesh's first 30 eigenfunctions its basis spans, benchmarks/contact_threshold.py,
+#: with a detector fitted on FAUST_r 000–039 and scored on 040–079) lies at 3–5 times the threshold
+#: of 0.99 recall on the training edges (0.0098 for the shipped detector); the recall there cuts too
+#: many edges falsely.
+CONTACT_THRESHOLD = 0.049
 #: a piece the cuts leave with fewer than this share of the points gets its edges back (a finger
 #: hanging by a few edges is worse than a contact left in: one-off trials on FAUST_r, 2026-12-22)
 MIN_PIECE = 0.01
@@ -157,26 +161,39 @@ def edge_features(points: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.
     return np.stack(feats, 1).astype(np.float32)
 
 
-def cut_contacts(points: np.ndarray, stiffness: sp.spmatrix, *, detector: ContactDetector | None = None,
-                 threshold: float = CONTACT_THRESHOLD) -> tuple[sp.csr_matrix, int]:
-    """The stiffness ``[n, n]`` (positive semi-definite, rows summing to zero) of a point cloud
-    ``[n, 3]`` with its contact edges removed, and how many were removed.
-
-    A piece the cuts would separate with fewer than :data:`MIN_PIECE` of the points keeps all its
-    edges. Masses are left as they are.
-    """
+def upper_edges(stiffness: sp.spmatrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(rows, cols, weights)`` ``[E]`` of the edges ``i < j`` of a stiffness ``[n, n]`` (weights
+    ``−W_ij``), in the order :func:`cut_edges` reads marks in."""
     L = sp.coo_matrix(stiffness)
     upper = L.row < L.col
-    rows, cols, w = L.row[upper], L.col[upper], -L.data[upper]
-    n = L.shape[0]
-    if rows.size == 0:
-        return sp.csr_matrix(stiffness), 0
-    p = (load_contact_detector() if detector is None else detector).probability(edge_features(points, rows, cols))
-    cut = p > threshold
+    return L.row[upper].astype(np.int64), L.col[upper].astype(np.int64), -L.data[upper]
+
+
+def cut_edges(stiffness: sp.spmatrix, marked: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The stiffness ``[n, n]`` without the ``marked`` ``[E]`` edges of :func:`upper_edges`, and
+    which of them were removed ``[E]`` bool: a piece the cuts would separate with fewer than
+    :data:`MIN_PIECE` of the points keeps all its edges. Rows still sum to zero."""
+    rows, cols, w = upper_edges(stiffness)
+    n = stiffness.shape[0]
+    cut = np.asarray(marked, dtype=bool).copy()
     kept = sp.coo_matrix((np.ones(int((~cut).sum())), (rows[~cut], cols[~cut])), shape=(n, n))
     _, label = connected_components(kept, directed=False)
     small = np.bincount(label)[label] < MIN_PIECE * n
     cut &= ~(small[rows] | small[cols])
     W = sp.coo_matrix((w[~cut], (rows[~cut], cols[~cut])), shape=(n, n)).tocsr()
     W = W + W.T
-    return (sp.diags(np.asarray(W.sum(1)).ravel()) - W).tocsr(), int(cut.sum())
+    return (sp.diags(np.asarray(W.sum(1)).ravel()) - W).tocsr(), cut
+
+
+def cut_contacts(points: np.ndarray, stiffness: sp.spmatrix, *, detector: ContactDetector | None = None,
+                 threshold: float = CONTACT_THRESHOLD) -> tuple[sp.csr_matrix, int]:
+    """The stiffness ``[n, n]`` (positive semi-definite, rows summing to zero) of a point cloud
+    ``[n, 3]`` with its contact edges removed (:func:`cut_edges` of the edges whose detector
+    probability exceeds ``threshold``), and how many were removed. Masses are left as they are.
+    """
+    rows, cols, _ = upper_edges(stiffness)
+    if rows.size == 0:
+        return sp.csr_matrix(stiffness), 0
+    p = (load_contact_detector() if detector is None else detector).probability(edge_features(points, rows, cols))
+    L, removed = cut_edges(stiffness, p > threshold)
+    return L, int(removed.sum())

@@ -32,7 +32,7 @@ import numpy as np
 
 from . import classical as cl
 from .defaults import (CLASSICAL_DEFAULTS, LANDMARK_K_INIT, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS,
-                       PARTIAL_K_FINAL, PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, REFINE_DEFAULTS,
+                       CUT_CLOUD_REZOOM_FROM, PARTIAL_K_FINAL, PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, REFINE_DEFAULTS,
                        check_partial_options, classical_basis_size, init_sizes, resolve_options, zoomout_size)
 from .frozen import FrozenModel, load_frozen, network_arrays
 from .prepared import PreparedShape, ensure_bases, landmark_vertices, prepare
@@ -490,11 +490,25 @@ def _frozen(X: PreparedShape, Y: PreparedShape, model: FrozenModel, o: dict[str,
         p2p = cl.adjoint_pointmap(C, x["evecs"][:, :k], y["evecs"][:, :k])
         tick("pointmap")
     else:
-        (_, vx, _), (_, vy, my) = ((a.astype(np.float32) for a in s.basis_arrays(zoom)) for s in (X, Y))
+        X_z, Y_z = _refinement_shapes(X, Y)
+        ensure_bases([X_z, Y_z], zoom)
+        (_, vx, _), (_, vy, my) = ((a.astype(np.float32) for a in s.basis_arrays(zoom)) for s in (X_z, Y_z))
+        if X_z is not X or Y_z is not Y:
+            k0 = min(CUT_CLOUD_REZOOM_FROM, zoom)
+            p2p = cl.adjoint_pointmap(C, x["evecs"][:, :k], y["evecs"][:, :k])
+            C = cl.pointmap_to_fmap(p2p, vx[:, :k0], vy[:, :k0], my)
         C, p2p = cl.zoomout(C, vx, vy, my, zoom, int(o["step"]), samples=_sample_sets(X, Y, o["zoomout_samples"]),
                             landmarks=None if lm is None else (lm[1], lm[0]))
         tick("refine")
     return MatchResult(p2p, C, "model", tick.timings)
+
+
+def _refinement_shapes(X: PreparedShape, Y: PreparedShape) -> tuple[PreparedShape, PreparedShape]:
+    """The shapes ZoomOut refines a model's map on: a point cloud whose Laplacian had its contacts
+    cut (what the model reads) is refined on its uncut Laplacian (:data:`CUT_CLOUD_REZOOM_FROM`);
+    anything else on itself."""
+    return tuple(s.with_cloud_laplacian(s.cloud_neighbors, False) if s.faces is None and s.cloud_contacts else s
+                 for s in (X, Y))
 
 
 def _frozen_features(model: FrozenModel, shape: PreparedShape, side: dict[str, Any]) -> np.ndarray:
@@ -569,7 +583,15 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         names += [f"{'prealigned' if prealign else 'rotated'}{i + 1}" for i in range(len(turned))]
     tick("prealign" if prealign else "rotations" if rotations > 1 else "fmap")
     if zoom is not None:
-        bx, by = X.basis(zoom, dtype=dtype, device=device), Y.basis(zoom, dtype=dtype, device=device)
+        X_z, Y_z = _refinement_shapes(X, Y)
+        bx, by = X_z.basis(zoom, dtype=dtype, device=device), Y_z.basis(zoom, dtype=dtype, device=device)
+        if X_z is not X or Y_z is not Y:
+            from .fmap.convert import pointmap_to_fmap
+
+            k0 = min(CUT_CLOUD_REZOOM_FROM, zoom)
+            phi_x, phi_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k]
+            candidates = [pointmap_to_fmap(adjoint_fmap_to_pointmap(c, phi_x, phi_y), bx.evecs[:, :k0], by.evecs[:, :k0],
+                                           by.mass) for c in candidates]
         samples = _sample_sets(X, Y, o["zoomout_samples"])
         samples = None if samples is None else tuple(torch.as_tensor(i, device=device) for i in samples)
         held = None if lm is None else (torch.as_tensor(lm[1], device=device), torch.as_tensor(lm[0], device=device))

@@ -8,8 +8,10 @@ Each mesh gives two clouds: its vertices, and the vertices of its decimation to 
 when the mesh geodesic between its ends (Dijkstra on the mesh's edges) exceeds
 :data:`~torchfmap.contacts.CONTACT_RATIO` times their distance. The classifier is scikit-learn's
 ``HistGradientBoostingClassifier`` (needs scikit-learn; seeded, so a refit gives the same
-arrays on the same library versions); the threshold printed is the one that keeps a recall of
-0.99 on these edges (:data:`~torchfmap.contacts.CONTACT_THRESHOLD`).
+arrays on the same library versions and edge order). The edges are those of
+:data:`FIT_NEIGHBORS`-neighbour Laplacians, the ones the shipped point-cloud model reads. Printed:
+the threshold that keeps a recall of 0.99 on these edges and the rates at
+:data:`~torchfmap.contacts.CONTACT_THRESHOLD` (chosen with benchmarks/contact_threshold.py).
 """
 from __future__ import annotations
 
@@ -22,9 +24,15 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from tqdm.auto import tqdm
 
-from ..contacts import CONTACT_RATIO, ContactDetector, edge_features
-from ..operators import CLOUD_NEIGHBORS, laplacian_and_mass
+from ..contacts import CONTACT_RATIO, CONTACT_THRESHOLD, ContactDetector, edge_features, upper_edges
+from ..operators import laplacian_and_mass
 from ..shape import Shape, load_shape
+
+
+#: neighbour count of the clouds' Laplacians the detector is fitted on: the shipped point-cloud
+#: model's (``cloud_neighbors`` of its config). A detector fitted on the edges of 30-neighbour
+#: Laplacians sees longer edges than those it then cuts.
+FIT_NEIGHBORS = 10
 
 
 def contact_labels(mesh: Shape, rows: np.ndarray, cols: np.ndarray, chunk: int = 400) -> np.ndarray:
@@ -45,13 +53,12 @@ def contact_labels(mesh: Shape, rows: np.ndarray, cols: np.ndarray, chunk: int =
     return geo > CONTACT_RATIO * np.maximum(euclid, 1e-12)
 
 
-def cloud_edges(points: np.ndarray, n_neighbors: int = CLOUD_NEIGHBORS) -> tuple[np.ndarray, np.ndarray]:
+def cloud_edges(points: np.ndarray, n_neighbors: int = FIT_NEIGHBORS) -> tuple[np.ndarray, np.ndarray]:
     """The edges ``(rows, cols)``, ``rows < cols``, of a cloud's Laplacian (:func:`~torchfmap.laplacian_and_mass`)."""
-    L = sp.triu(laplacian_and_mass(Shape(points, None), n_neighbors=n_neighbors)[0], 1).tocoo()
-    return L.row.astype(np.int64), L.col.astype(np.int64)
+    return upper_edges(laplacian_and_mass(Shape(points, None), n_neighbors=n_neighbors)[0])[:2]
 
 
-def edge_dataset(meshes: list[Shape], n_neighbors: int = CLOUD_NEIGHBORS) -> tuple[np.ndarray, np.ndarray]:
+def edge_dataset(meshes: list[Shape], n_neighbors: int = FIT_NEIGHBORS) -> tuple[np.ndarray, np.ndarray]:
     """Features ``[E, 46]`` and labels ``[E]`` of the Laplacian edges of every mesh's vertices and
     of its decimation's (:func:`~torchfmap.data.remesh.remesh_manifold`), as clouds."""
     from ..data.remesh import remesh_manifold
@@ -94,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset", help="folder with off/tr_reg_XXX.off meshes")
     ap.add_argument("--shapes", default="0-80", help="ids START-STOP of the meshes to fit on (default 0-80)")
-    ap.add_argument("--neighbors", type=int, default=CLOUD_NEIGHBORS)
+    ap.add_argument("--neighbors", type=int, default=FIT_NEIGHBORS)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     start, stop = map(int, args.shapes.split("-"))
@@ -104,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     p = detector.probability(X)
     threshold = float(np.quantile(p[Y], 0.01))
     print(f"{len(Y)} edges, {Y.mean():.2%} contacts; {detector.roots.size} trees; recall 0.99 at threshold "
-          f"{threshold:.4f}, where {np.mean(p[~Y] > threshold):.2%} of the other edges are cut")
+          f"{threshold:.4f}, where {np.mean(p[~Y] > threshold):.2%} of the other edges are cut; at "
+          f"{CONTACT_THRESHOLD}: recall {np.mean(p[Y] > CONTACT_THRESHOLD):.2%}, "
+          f"{np.mean(p[~Y] > CONTACT_THRESHOLD):.2%} of the others")
     detector.save(args.out)
     return 0
 
