@@ -48,7 +48,8 @@ def agreement(mesh_basis: tuple[np.ndarray, np.ndarray], mass: np.ndarray, L: sp
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default=str(FAUST_R))
-    ap.add_argument("--detector", default=None, help="a detector saved by torchfmap.training.contacts (default: shipped)")
+    ap.add_argument("--detector", default=None,
+                    help="a detector saved by torchfmap.training.contacts (default: the shipped one)")
     ap.add_argument("--shapes", default="40-79", help="FAUST_r ids FIRST-LAST")
     ap.add_argument("--every", type=int, default=2)
     ap.add_argument("--thresholds", default="0.0138,0.04,0.066,0.13")

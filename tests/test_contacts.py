@@ -9,7 +9,8 @@ import scipy.sparse as sp
 from scipy.special import expit
 
 import torchfmap as tfm
-from torchfmap.contacts import ContactDetector, cut_contacts, cut_edges, edge_features, load_contact_detector, upper_edges
+from torchfmap.contacts import (ContactDetector, cut_contacts, cut_edges, edge_features, load_contact_detector,
+                                upper_edges)
 from torchfmap.operators import laplacian_and_mass
 from torchfmap.prepared import PreparedShape
 

@@ -590,8 +590,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
 
             k0 = min(CUT_CLOUD_REZOOM_FROM, zoom)
             phi_x, phi_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k]
-            candidates = [pointmap_to_fmap(adjoint_fmap_to_pointmap(c, phi_x, phi_y), bx.evecs[:, :k0], by.evecs[:, :k0],
-                                           by.mass) for c in candidates]
+            p2ps = [adjoint_fmap_to_pointmap(c, phi_x, phi_y) for c in candidates]
+            candidates = [pointmap_to_fmap(p, bx.evecs[:, :k0], by.evecs[:, :k0], by.mass) for p in p2ps]
         samples = _sample_sets(X, Y, o["zoomout_samples"])
         samples = None if samples is None else tuple(torch.as_tensor(i, device=device) for i in samples)
         held = None if lm is None else (torch.as_tensor(lm[1], device=device), torch.as_tensor(lm[0], device=device))

@@ -37,6 +37,7 @@ __all__ = [
     "read_vts", "ground_truth_map",
     "JOINT_NAMES", "JOINT_PARENTS", "BodyTemplate", "articulated_body", "body_template",
     "random_pose", "remesh_variant", "shape_family", "write_dataset",
-    "decimate", "subdivide", "remesh", "remesh_manifold", "remesh_with_correspondence", "transfer_correspondence", "ground_truth_offset",
+    "decimate", "subdivide", "remesh", "remesh_manifold", "remesh_with_correspondence", "transfer_correspondence",
+    "ground_truth_offset",
     "PartialShape", "plane_cut", "holes", "submesh", "scan_like", "scan_like_with_info", "marching_cubes_remesh",
 ]

@@ -13,8 +13,8 @@ from scipy.spatial import cKDTree
 
 from ..shape import Shape, ShapeError, validate_shape
 
-__all__ = ["decimate", "collapse", "subdivide", "remesh", "remesh_manifold", "remesh_with_correspondence", "transfer_correspondence",
-           "ground_truth_offset", "REMESH_KINDS"]
+__all__ = ["decimate", "collapse", "subdivide", "remesh", "remesh_manifold", "remesh_with_correspondence",
+           "transfer_correspondence", "ground_truth_offset", "REMESH_KINDS"]
 
 #: Remeshing recipes understood by :func:`remesh`.
 REMESH_KINDS = ("decimate", "decimate+subdivide", "subdivide")
