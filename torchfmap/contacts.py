@@ -46,7 +46,7 @@ CONTACT_RATIO = 4.0
 #: probability above which an edge is cut. The cut whose cloud Laplacian comes closest to the mesh's
 #: (the share of the mesh's first 30 eigenfunctions its basis spans, benchmarks/contact_threshold.py,
 #: with a detector fitted on FAUST_r 000–039 and scored on 040–079) lies at 3–5 times the threshold
-#: of 0.99 recall on the training edges (0.0098 for the shipped detector); the recall there cuts too
+#: of 0.99 recall on the training edges (0.0093 for the shipped detector); the recall there cuts too
 #: many edges falsely.
 CONTACT_THRESHOLD = 0.049
 #: a piece the cuts leave with fewer than this share of the points gets its edges back (a finger

@@ -92,7 +92,7 @@ PARTIAL_GEODESIC_ITERS = 4
 POINT_CLOUD_REZOOM_FROM = 30
 #: A model that reads point-cloud Laplacians with their contacts cut (``cloud_contacts``) gives its
 #: map in the cut bases; ZoomOut then starts again from this size in the uncut ones, whose high
-#: frequencies the false cuts do not disturb (FAUST_r, 38 point-cloud test pairs: 2.30 against 2.71
+#: frequencies the false cuts do not disturb (FAUST_r, 38 point-cloud test pairs: 2.30 against 2.79
 #: refined in the cut bases, benchmarks/RESULTS.md).
 CUT_CLOUD_REZOOM_FROM = 30
 #: The matcher's options that apply to partial matching (it has its own energy and weights).
