@@ -4,7 +4,7 @@ detector (:mod:`torchfmap.contacts`) at several thresholds, on FAUST_r shapes as
 vertices.
 
     python benchmarks/contact_threshold.py [--detector FILE] [--shapes 40-79] [--every 2]
-        [--thresholds 0.0138,0.04,0.066,0.13] [--neighbors 10] [--k 30]
+        [--thresholds 0.0138,0.04,0.066,0.13] [--neighbors 10] [--k 30] [--decimated]
 
 For each shape and each cut (none; each threshold; the oracle, which cuts exactly the edges the
 mesh labels as contacts, :func:`torchfmap.training.contacts.contact_labels`): the share of the
@@ -13,6 +13,8 @@ span (1: the same subspace; the functional map lives there), the mean relative e
 eigenvalues λ1..λ(k−1), and the shares of contact and other edges the cut removes. Choose the
 threshold on shapes the detector was not fitted on: fit one on 000–039
 (``python -m torchfmap.training.contacts DATA --shapes 0-40 --out FILE``) and score 040–079.
+``--decimated``: the clouds are the vertices of the meshes decimated to half their faces
+(:func:`torchfmap.data.remesh_manifold`; unevenly spread), against those meshes.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ from _results import FAUST_R, existing_data
 
 import torchfmap as tfm
 from torchfmap.contacts import cut_edges, edge_features, load_contact_detector, upper_edges
+from torchfmap.data import remesh_manifold
 from torchfmap.eigensolver import eigsh_smallest
 from torchfmap.operators import laplacian_and_mass
 from torchfmap.training.contacts import contact_labels
@@ -55,6 +58,7 @@ def main() -> int:
     ap.add_argument("--thresholds", default="0.0138,0.04,0.066,0.13")
     ap.add_argument("--neighbors", type=int, default=10)
     ap.add_argument("--k", type=int, default=30)
+    ap.add_argument("--decimated", action="store_true", help="the vertices of the decimated meshes as clouds")
     args = ap.parse_args()
     data = existing_data(args.data)
     if data is None:
@@ -65,6 +69,8 @@ def main() -> int:
     table: dict[str, list] = {}
     for i in range(first, last + 1, args.every):
         mesh = tfm.load_shape(data / "off" / f"tr_reg_{i:03d}.off").scaled_to_area(1.0)
+        if args.decimated:
+            mesh = remesh_manifold(mesh, "decimate")
         W, mass = laplacian_and_mass(mesh)
         basis = eigsh_smallest(W, mass, args.k, workers=1)
         cloud = tfm.Shape(mesh.verts, None)
@@ -80,7 +86,8 @@ def main() -> int:
             table.setdefault(name, []).append((share, err, removed[label].mean() if label.any() else 0.0,
                                               removed[~label].mean()))
         print(f"tr_reg_{i:03d}: {label.mean():.2%} of {label.size} edges are contacts", file=sys.stderr)
-    print(f"\nFAUST_r {args.shapes} (every {args.every}), {args.neighbors}-neighbour clouds, k = {args.k}\n")
+    kind = "decimated" if args.decimated else "even"
+    print(f"\nFAUST_r {args.shapes} (every {args.every}), {kind} {args.neighbors}-neighbour clouds, k = {args.k}\n")
     print("| cut | subspace share (mean) | (min) | eigenvalue error | contacts removed | others removed |")
     print("|---|---|---|---|---|---|")
     for name, r in table.items():
