@@ -156,9 +156,9 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
 def test_point_cloud_model_matches_the_pair_the_mesh_model_fails(faust_dir: Path):
     """094 -> 097 as face-less point clouds: the mesh-trained model's map is 19.1 (measured, exact,
-    on the meshes) with or without trilateration; the model trained on point clouds 3.34 (3.22
-    before its training on cut contacts), from its own map after ZoomOut, which is not
-    trilaterated (its checkpoint says it was trained on point clouds). Two point clouds with the
+    on the meshes) with or without trilateration; the model trained on point clouds 3.22, from its
+    own map after ZoomOut, which is not trilaterated (its checkpoint says it was trained on point
+    clouds). Two point clouds with the
     mesh-trained model are pointed to it."""
     import warnings
 
@@ -174,21 +174,18 @@ def test_point_cloud_model_matches_the_pair_the_mesh_model_fails(faust_dir: Path
 
 
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
-@pytest.mark.parametrize("pair, bound", [(("tr_reg_086", "tr_reg_087"), 0.06), (("tr_reg_092", "tr_reg_082"), 0.025)])
-def test_point_cloud_model_reads_cut_contacts_and_refines_uncut(faust_dir: Path, pair: tuple[str, str], bound: float):
-    """The shipped point-cloud model reads Laplacians whose contacts are cut (its checkpoint says so),
-    and its map is refined by ZoomOut in the uncut bases: the kept point map is the one the returned
-    ``C`` gives in those bases (99.96 % of the points; 0.1 % in the cut ones). Measured: 086 -> 087
-    (arms against the body) 4.75, against 7.05 for the model trained without the cut; 092 -> 082
-    1.60, where the cut model's map refined in the cut bases gave 9.72."""
+def test_a_model_reading_cut_contacts_is_refined_uncut(faust_dir: Path):
+    """A model whose config says it reads Laplacians with their contacts cut (here the shipped
+    point-cloud model, flipped) gets its map refined by ZoomOut in the uncut bases: the kept point
+    map is the one the returned ``C`` gives in those bases, not in the cut ones."""
     from torchfmap import classical as cl
-    from torchfmap.frozen import load_frozen
     from torchfmap.prepared import PreparedShape
 
-    assert load_frozen("pretrained_pointcloud").config["cloud_contacts"]
-    err, res = _point_cloud_error(faust_dir, "pretrained_pointcloud", pair)
-    assert err < bound, err
+    net = load_model("pretrained_pointcloud")
+    net.config["cloud_contacts"] = True
+    pair = ("tr_reg_092", "tr_reg_082")
     source, target = (tfm.Shape(tfm.load_shape(faust_dir / "off" / f"{n}.off").verts, None) for n in pair)
+    res = tfm.match(source, target, model=net)
     k = res.fmap_t2s.shape[0]
     agreement = []
     for contacts in (False, True):
@@ -251,9 +248,8 @@ def test_pretrained_partial_cut_the_distortion_alone_gets_wrong(faust_dir: Path,
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
 def test_point_cloud_model_reads_unevenly_spread_points(faust_dir: Path):
     """082 -> 080 as the vertices of their decimated meshes (half the faces, points denser where the
-    surface curves), face-less: 1.68 (exact, on the decimated target mesh, ground truth by nearest
-    vertex; 2.16 before the training on cut contacts), where the point-cloud model trained on evenly
-    spread clouds only gave 20.4 (measured)."""
+    surface curves), face-less: 2.16 (exact, on the decimated target mesh, ground truth by nearest
+    vertex), where the point-cloud model trained on evenly spread clouds only gave 20.4 (measured)."""
     from torchfmap.data import remesh_with_correspondence
 
     meshes, gts = zip(*(remesh_with_correspondence(tfm.load_shape(faust_dir / "off" / f"{name}.off"),

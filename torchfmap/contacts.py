@@ -19,10 +19,11 @@ Laplacians the shipped point-cloud model reads. On the held-out tr_reg_097 it ma
 contact edges and 5.5 % of the others at :data:`CONTACT_THRESHOLD`; after the cut has given small
 pieces their edges back, 66 % and 3.7 % are removed (benchmarks/RESULTS.md).
 
-The cut is an option (``cloud_contacts`` of :class:`~torchfmap.PreparedShape` and of the training
-data), which a model records: the shipped point-cloud model reads cut Laplacians, and
-:func:`~torchfmap.match` then refines its maps in the uncut bases
-(:data:`~torchfmap.defaults.CUT_CLOUD_REZOOM_FROM`). Other point clouds are prepared uncut.
+The cut is off by default (``cloud_contacts`` of :class:`~torchfmap.PreparedShape` and of the
+training data). A model trained with it records it, and :func:`~torchfmap.match` then refines its
+maps in the uncut bases (:data:`~torchfmap.defaults.CUT_CLOUD_REZOOM_FROM`). Such a model
+(configs/faust_r_points_cut.yaml) gains on the touching shapes but not on the mean: FAUST_r point
+clouds, 190 test pairs, 2.54 against 2.48 for the shipped model (benchmarks/RESULTS.md).
 """
 from __future__ import annotations
 

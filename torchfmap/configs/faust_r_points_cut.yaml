@@ -1,8 +1,8 @@
-# The shipped point-cloud model: faust_r_points_dec.yaml's model fine-tuned for 750 steps on the same
+# faust_r_points_dec.yaml's model (the shipped point-cloud one) fine-tuned for 750 steps on the same
 # clouds with their Laplacians' contacts cut (torchfmap.contacts: the edges that join a hand to a
-# thigh, or two legs that touch, found by the shipped detector). On 38 FAUST_r point-cloud test
-# pairs: 2.30 against 2.56 (benchmarks/RESULTS.md). Run faust_r_points_dec.yaml first; its last
-# checkpoint is this run's start. Unsupervised.
+# thigh, or two legs that touch, found by the shipped detector). Measured, not shipped: 2.32 against
+# 2.56 on 38 FAUST_r point-cloud test pairs, but 2.54 against 2.48 on 190 (benchmarks/RESULTS.md).
+# Run faust_r_points_dec.yaml first (or --set init=pretrained_pointcloud). Unsupervised.
 name: faust_r_points_cut
 seed: 0
 out: runs/faust_r_points_cut

@@ -1,9 +1,8 @@
-# The point-cloud model of faust_r_points_n10.yaml fine-tuned for 750 steps on the training
+# The shipped point-cloud model (faust_r_points_n10.yaml) fine-tuned for 750 steps on the training
 # shapes as uniform point clouds and, beside each, its decimated mesh's vertices as a point cloud
 # (denser where the surface curves, as scanners' clouds are): on such clouds of the training shapes
 # the 10-neighbour model's error rose from 2.9 to 15 (benchmarks/RESULTS.md). Run the chain up to
-# faust_r_points_n10.yaml first; its last checkpoint is this run's start (faust_r_points_cut.yaml,
-# the shipped model, continues from this one). Unsupervised.
+# faust_r_points_n10.yaml first; its last checkpoint is this run's start. Unsupervised.
 name: faust_r_points_dec
 seed: 0
 out: runs/faust_r_points_dec
