@@ -158,8 +158,7 @@ def test_point_cloud_model_matches_the_pair_the_mesh_model_fails(faust_dir: Path
     """094 -> 097 as face-less point clouds: the mesh-trained model's map is 19.1 (measured, exact,
     on the meshes) with or without trilateration; the model trained on point clouds 3.22, from its
     own map after ZoomOut, which is not trilaterated (its checkpoint says it was trained on point
-    clouds). Two point clouds with the
-    mesh-trained model are pointed to it."""
+    clouds). Two point clouds with the mesh-trained model are pointed to it."""
     import warnings
 
     err, res = _point_cloud_error(faust_dir, "pretrained_pointcloud", ("tr_reg_094", "tr_reg_097"))
