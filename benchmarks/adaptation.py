@@ -3,7 +3,8 @@
 did not train for.
 
     python benchmarks/adaptation.py [--steps 30] [--every 47] [--limit 8] [--sets faust,pointcloud,synthetic]
-        [--model pretrained] [--shapes 80-99] [--out runs/bench/adaptation.jsonl] [--png docs/adaptation.png]
+        [--model pretrained] [--shapes 80-99] [--refine zoomout] [--out runs/bench/adaptation.jsonl]
+        [--png docs/adaptation.png]
 
 Sets: ``faust``: every ``--every``-th of the 380 ordered FAUST_r test pairs of 080–099 (``--limit``
 of them; ``--shapes 0-79``: of the training shapes' pairs instead); ``pointcloud``: the same pairs
@@ -13,8 +14,9 @@ as face-less point clouds (the FAUST_r vertices; the model was trained on meshes
 denser where the surface curves, as scanners' are), ground truth moved to the nearest
 vertex, errors on the decimated target mesh; ``synthetic``: consecutive pairs of 12 generated bodies
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
-``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps)`` (ZoomOut to 200 both
-ways); errors are exact geodesic errors on the target ×100 (for a point cloud, on the mesh its
+``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps, refine=--refine)`` (by
+default ZoomOut to 200 both ways; ``--refine features``: the network's map refined with its
+features); errors are exact geodesic errors on the target ×100 (for a point cloud, on the mesh its
 points are the vertices of, as published point-cloud tables measure them; ``--pc-heat``: heat
 geodesics on the point cloud itself, which the figures before 2026-12-21 used). Records are appended to ``--out``
 so an interrupted run resumes. ``--png``: the point-cloud pair with the largest error without
@@ -89,6 +91,8 @@ def main() -> int:
     ap.add_argument("--sets", default="faust,pointcloud,synthetic")
     ap.add_argument("--out", default="runs/bench/adaptation.jsonl")
     ap.add_argument("--pc-heat", action="store_true", help="measure point-cloud maps by heat geodesics on the point cloud")
+    ap.add_argument("--refine", default="zoomout", choices=["zoomout", "features", "none"],
+                    help="the matcher's refinement (default zoomout)")
     ap.add_argument("--png", default=None, help="draw the worst point-cloud pair before and after adaptation")
     ap.add_argument("--shapes", default="80-99",
                     help="FAUST_r ids to pair, FIRST-LAST (default the test shapes; 0-79: the training shapes, "
@@ -97,20 +101,21 @@ def main() -> int:
     first, last = (int(v) for v in args.shapes.split("-"))
     warnings.simplefilter("ignore", ShapeWarning)  # the point clouds' one duplicate point is merged
     data = Path(args.data) if Path(args.data).exists() else None  # the generated set runs without it
-    key = lambda r: (r["set"], r["pair"], r["steps"])  # noqa: E731
+    key = lambda r: (r["set"], r["pair"], r["steps"], r.get("refine", "zoomout"))  # noqa: E731
     done = load_results(args.out, key)
     model = tfm.load_model(args.model)
     with open(args.out, "a") as out:
         for kind, name, sa, sb, ca, cb, on in cases(args.sets.split(","), data, args.every, args.limit, args.pc_heat,
                                                              range(first, last + 1)):
             for steps in (0, args.steps):
-                if (kind, name, steps) in done:
+                if (kind, name, steps, args.refine) in done:
                     continue
                 t0 = time.perf_counter()
-                res = tfm.match(sa, sb, model=model, finetune_steps=steps or None)
+                res = tfm.match(sa, sb, model=model, finetune_steps=steps or None, refine=args.refine)
                 sec = time.perf_counter() - t0
                 err = 100 * float(geodesic_error(on, res.p2p_s2t, ca, cb).mean())
-                rec = dict(set=kind, pair=name, steps=steps, error=err, method=res.method, scores=res.scores, s=sec)
+                rec = dict(set=kind, pair=name, steps=steps, refine=args.refine, error=err, method=res.method,
+                           scores=res.scores, s=sec)
                 done[key(rec)] = rec
                 out.write(json.dumps(rec) + "\n")
                 out.flush()
@@ -120,13 +125,14 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|")
     for kind in args.sets.split(","):
         names = sorted({r["pair"] for r in done.values() if r["set"] == kind and r["steps"] == 0
-                        and (kind, r["pair"], args.steps) in done})
+                        and r.get("refine", "zoomout") == args.refine
+                        and (kind, r["pair"], args.steps, args.refine) in done})
         if not names:
             continue
-        e0 = np.array([done[(kind, n, 0)]["error"] for n in names])
-        e1 = np.array([done[(kind, n, args.steps)]["error"] for n in names])
-        kept = sum(done[(kind, n, args.steps)]["method"] == "adapted" for n in names)
-        sec = np.mean([done[(kind, n, args.steps)]["s"] for n in names])
+        e0 = np.array([done[(kind, n, 0, args.refine)]["error"] for n in names])
+        e1 = np.array([done[(kind, n, args.steps, args.refine)]["error"] for n in names])
+        kept = sum(done[(kind, n, args.steps, args.refine)]["method"] == "adapted" for n in names)
+        sec = np.mean([done[(kind, n, args.steps, args.refine)]["s"] for n in names])
         w = int(np.argmax(e0))
         print(f"| {kind} | {len(names)} | {e0.mean():.2f} | {e1.mean():.2f} | {e0[w]:.2f} → {e1[w]:.2f} "
               f"({names[w]}) | {(e1 < e0 - 0.05).sum()} / {(e1 > e0 + 0.05).sum()} | {kept} | {sec:.0f} |")

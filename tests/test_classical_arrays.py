@@ -8,8 +8,8 @@ import torch
 
 from torchfmap import classical as cl
 from torchfmap.descriptors import landmark_wks, spectral_descriptors
-from torchfmap.fmap import (adjoint_fmap_to_pointmap, icp_refine, knn, laplacian_mask, orthogonality_error, pointmap_to_fmap,
-                            solve_fmap, zoomout)
+from torchfmap.fmap import (adjoint_fmap_to_pointmap, feature_refine, icp_refine, knn, laplacian_mask,
+                            orthogonality_error, pointmap_to_fmap, solve_fmap, zoomout)
 from torchfmap.fmap.solve import descriptor_commutativity_operators
 from torchfmap.prepared import PreparedShape
 
@@ -119,3 +119,39 @@ def test_identity_map_is_recovered(make_bumpy_sphere):
     assert isinstance(res.fmap_t2s, np.ndarray) and res.fmap_t2s.shape == (30, 30)
     assert (res.p2p_s2t == np.arange(s.n_verts)).mean() > 0.99
     np.testing.assert_allclose(res.fmap_t2s.T @ res.fmap_t2s, np.eye(30), atol=0.05)
+
+
+def test_feature_refinement_repairs_a_noisy_map_and_equals_the_torch_one(make_bumpy_sphere):
+    """A shape matched to itself through a noisy C: the features (here the vertices' positions,
+    exact for a self-map) pull the point map back to the identity, where the spectral
+    coordinates alone leave it off; numpy and torch give the same map."""
+    s = PreparedShape(make_bumpy_sphere(3), cache=False)
+    _, phi, mass = s.basis_arrays(30)
+    rng = np.random.default_rng(0)
+    C0 = np.eye(30) + 0.5 * rng.standard_normal((30, 30))
+    feats = s.verts - s.verts.mean(0)
+    identity = np.arange(s.n_verts)
+    C, p2p = cl.feature_refine(C0, phi, phi, mass, feats, feats)
+    _, spectral = cl.feature_refine(C0, phi, phi, mass, feats, feats, weight=0.0)
+    # measured: 0.81 of the vertices right, against 0.05 by the same iterations without the
+    # features and 0.01 by the adjoint point map of C0
+    assert (p2p == identity).mean() > 0.7 and (spectral == identity).mean() < 0.2
+    np.testing.assert_allclose(C, cl.pointmap_to_fmap(p2p, phi, phi, mass))
+    T = torch.as_tensor
+    Ct, p2pt = feature_refine(T(C0), T(phi), T(phi), T(mass), T(feats), T(feats))
+    np.testing.assert_array_equal(p2p, p2pt.numpy())
+    np.testing.assert_allclose(C, Ct.numpy(), atol=1e-10)
+    # The first iterations on samples (as for large shapes), the last at full resolution.
+    samples = (s.samples(300), s.samples(300))
+    C, p2p = cl.feature_refine(C0, phi, phi, mass, feats, feats, samples=samples)
+    Ct, p2pt = feature_refine(T(C0), T(phi), T(phi), T(mass), T(feats), T(feats), samples=tuple(map(T, samples)))
+    assert (p2p == identity).mean() > 0.7  # measured 1.00
+    np.testing.assert_array_equal(p2p, p2pt.numpy())
+    np.testing.assert_allclose(C, Ct.numpy(), atol=1e-10)
+    # Without the features' weight, one iteration is the adjoint point map.
+    _, p2p0 = cl.feature_refine(C0, phi, phi, mass, feats, feats, iters=1, weight=0.0)
+    np.testing.assert_array_equal(p2p0, cl.adjoint_pointmap(C0, phi, phi))
+    with pytest.raises(ValueError, match="at least 1 iteration"):
+        cl.feature_refine(C0, phi, phi, mass, feats, feats, iters=0)
+    with pytest.raises(ValueError, match="do not fit bases"):
+        cl.feature_refine(C0, phi, phi, mass, feats[:-1], feats)

@@ -123,7 +123,7 @@ def test_model_match_on_the_command_line_does_not_import_torch(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "False 0", proc.stdout + proc.stderr
-    assert np.load(tmp_path / "C.npy").shape == (200, 200)
+    assert np.load(tmp_path / "C.npy").shape == (128, 128)  # refined with the features at the network's size
     assert len(np.loadtxt(tmp_path / "m.txt", dtype=np.int64)) == 642
 
 

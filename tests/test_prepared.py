@@ -100,6 +100,10 @@ def test_options_of_the_other_path_are_refused(make_bumpy_sphere):
         tfm.match(s, s, rotations=4)
     with pytest.raises(ValueError, match="k_final applies to refine='zoomout'"):
         tfm.match(s, s, refine="icp", k_final=30)
+    with pytest.raises(ValueError, match="refine='features' .* needs a model"):
+        tfm.match(s, s, refine="features")
+    with pytest.raises(ValueError, match="not with a network's features"):
+        tfm.match(s, s, partial=True, refine="features")
 
 
 def test_background_children_solve_several_shapes_and_draw_zoomouts_samples(tmp_cache, make_bumpy_sphere):

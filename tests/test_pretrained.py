@@ -74,6 +74,23 @@ def test_pretrained_is_rotation_invariant(faust_dir: Path):
     assert abs(errs[1] - errs[0]) < 0.002, errs
 
 
+def test_feature_refinement_improves_the_networks_map(faust_dir: Path):
+    """refine="features" (the network's features beside the spectral coordinates) lowers the
+    network's error on a test pair, from a fresh prepared pair, on the frozen and the torch
+    path alike (measured ×100: 1.76 alone, 1.60 refined, on both)."""
+    a, b = "tr_reg_081", "tr_reg_098"
+    sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
+    ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
+    err = {}
+    for how in ("none", "features"):
+        for model in ("pretrained", load_model("pretrained")):
+            res = match_with_model(sa, sb, model, refine=how)
+            err[how, isinstance(model, str)] = evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean()
+    for frozen in (True, False):
+        assert err["features", frozen] < err["none", frozen] - 0.001, err
+    assert abs(err["features", True] - err["features", False]) < 5e-4, err
+
+
 def test_zoomout_size_grows_from_the_model():
     assert [zoomout_size(k) for k in (20, 50, 80, 128, 300)] == [100, 100, 160, 200, 200]
 

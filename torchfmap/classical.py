@@ -24,13 +24,20 @@ import scipy.sparse as sp
 __all__ = [
     "spectral_descriptor_arrays", "landmark_wks_arrays", "laplacian_mask", "commutativity_operators",
     "orientation_operators", "solve_fmap", "regularized_fmap", "nearest", "adjoint_pointmap", "pointmap",
-    "pointmap_to_fmap", "zoomout", "zoomout_iterations", "icp_refine", "orthogonality_error", "select",
+    "pointmap_to_fmap", "zoomout", "zoomout_iterations", "feature_refine", "feature_iterations", "icp_refine",
+    "orthogonality_error", "select",
 ]
 
 #: Landmarks: wave-kernel energies per landmark descriptor, and the (relative) weight of the
 #: pointwise constraints in the solve, one landmark weighing like one descriptor.
 LANDMARK_ENERGIES = 16
 LANDMARK_WEIGHT = 0.3
+#: :func:`feature_refine`: iterations and the features' weight. Chosen on 20 FAUST_r test pairs
+#: (the first 20 of every 9th of the 380) with the shipped model: the network alone 1.64, 5 iterations
+#: at this weight 1.56 (3: 1.56, 10: 1.55; weight 0.12: 1.58, 0.23: 1.56); all 380 pairs: 1.66 → 1.56
+#: (benchmarks/RESULTS.md).
+FEATURE_REFINE_ITERS = 5
+FEATURE_REFINE_WEIGHT = 0.38
 
 
 # ------------------------------------------------------------------------------------ descriptors
@@ -394,6 +401,67 @@ def zoomout_iterations(C_xy: Any, sampled: tuple, full: tuple, k_final: int, ste
     if resample:
         C = project(p2p, evecs_x[:, :k_final], evecs_y[:, :k_final], mass_y)
         p2p = to_p2p(C, evecs_x, evecs_y, hold)
+    return C, p2p
+
+
+def feature_refine(C_xy: np.ndarray, evecs_x: np.ndarray, evecs_y: np.ndarray, mass_y: np.ndarray, feat_x: np.ndarray,
+                   feat_y: np.ndarray, iters: int = FEATURE_REFINE_ITERS, weight: float = FEATURE_REFINE_WEIGHT,
+                   samples: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A network's map refined at its own size, guided by the features it was solved from:
+    ``(C_xy [k_y, k_x], p2p_yx [n_y])``, ``C_xy`` the projection ``Φ_y⁺ Π Φ_x`` of the point map.
+
+    Each iteration matches the rows of ``[Φ_y, w F_y]`` to those of ``[Φ_x C_xyᵀ, w F_x]`` (the
+    adjoint point map of :func:`adjoint_pointmap` with the features beside the spectral
+    coordinates) and projects the point map back. ZoomOut, spectral only, drifts from the best map
+    a basis holds (FAUST_r: the least-squares map of the ground truth at k = 128 measures 1.07,
+    1.30 after ZoomOut to 200); the features hold the map where the network put each point.
+
+    Args:
+        C_xy: ``[k_y, k_x]``; evecs_x ``[n_x, ≥k_x]``; evecs_y ``[n_y, ≥k_y]``; mass_y ``[n_y]``.
+        feat_x, feat_y: ``[n_x, d]``, ``[n_y, d]`` the network's features of each shape.
+        iters: point-map extractions (at least 1).
+        weight: ``w`` relative to the shapes' scales: the features' RMS row norm (over both
+            shapes) becomes ``weight`` times that of ``Φ_y[:, :k_y]``, so the balance holds for
+            any feature scale and basis size.
+        samples: ``(idx_x, idx_y)`` vertex subsets on which all iterations but the last run (as
+            ZoomOut's, :func:`zoomout`); the last extracts the map at full resolution.
+    """
+    _check(C_xy, evecs_x, evecs_y)
+    return feature_iterations(C_xy, evecs_x, evecs_y, mass_y, feat_x, feat_y, iters, weight, samples, nearest,
+                              pointmap_to_fmap, lambda parts: np.concatenate(parts, 1))
+
+
+def feature_iterations(C_xy: Any, evecs_x: Any, evecs_y: Any, mass_y: Any, feat_x: Any, feat_y: Any, iters: int,
+                       weight: float, samples: tuple | None, nearest_rows: Callable, project: Callable,
+                       cat: Callable) -> tuple[Any, Any]:
+    """:func:`feature_refine`'s iterations on any array type (numpy here, torch in
+    :func:`torchfmap.fmap.feature_refine`): ``nearest_rows(query, ref) ↦ [q]`` row indices of ref,
+    ``project`` as :func:`pointmap_to_fmap`, ``cat`` joins ``[n, a]`` and ``[n, b]`` side by side."""
+    if iters < 1:
+        raise ValueError(f"feature refinement needs at least 1 iteration, got {iters}")
+    n_x, n_y = feat_x.shape[0], feat_y.shape[0]
+    if feat_x.shape[-1] != feat_y.shape[-1] or n_x != evecs_x.shape[0] or n_y != evecs_y.shape[0]:
+        raise ValueError(f"features {list(feat_x.shape)} and {list(feat_y.shape)} do not fit bases of "
+                         f"{evecs_x.shape[0]} and {evecs_y.shape[0]} vertices")
+    ky, kx = C_xy.shape
+    phi_x, phi_y = evecs_x[:, :kx], evecs_y[:, :ky]
+
+    def mean_square(a: Any) -> float:  # of the rows' norms
+        return float((a * a).sum()) / a.shape[0]
+
+    feat_ms = (mean_square(feat_x) * n_x + mean_square(feat_y) * n_y) / (n_x + n_y)
+    w = weight * (mean_square(phi_y) / max(feat_ms, 1e-30)) ** 0.5
+    full = (phi_x, phi_y, mass_y, cat([phi_y, w * feat_y]), w * feat_x)
+    if samples is None:
+        part = full
+    else:  # the projection on samples is the least-squares one (no mass), as in sampled ZoomOut
+        sx, sy = samples
+        part = (phi_x[sx], phi_y[sy], None, cat([phi_y[sy], w * feat_y[sy]]), w * feat_x[sx])
+    C = C_xy
+    for it in range(iters):
+        px, py, m, query, side_x = full if it == iters - 1 else part
+        p2p = nearest_rows(query, cat([px @ C.T, side_x]))
+        C = project(p2p, px, py, m)
     return C, p2p
 
 

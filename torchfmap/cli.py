@@ -29,8 +29,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from .defaults import (CLASSICAL_DEFAULTS, CZO_DEFAULTS, MATCH_BASES, MODEL_BASIS_GUESS, MODEL_DEFAULTS,
-                       PARTIAL_BASIS, REFINE_DEFAULTS, SYMMETRY_K_FINAL, check_partial_options, classical_basis_size,
-                       init_sizes, resolve_options)
+                       MODEL_EIG_GUESS, PARTIAL_BASIS, REFINE_DEFAULTS, REFINEMENTS, SYMMETRY_K_FINAL,
+                       check_partial_options, classical_basis_size, init_sizes, resolve_options)
 
 __all__ = ["main", "read_map_file", "read_landmarks_file", "read_values_file", "CLIError"]
 
@@ -303,7 +303,9 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--with-classical", action="store_true", default=None,
                    help="also run the classical pipeline and keep the map closer to an isometry (smaller ||C^T C - I||)")
     g = p.add_argument_group("refinement (both paths)")
-    g.add_argument("--refine", choices=["zoomout", "icp", "none"], help="refinement (default zoomout)")
+    g.add_argument("--refine", choices=list(REFINEMENTS),
+                   help="refinement (default: zoomout; with --model, features, the network's map refined with its "
+                        "features, unless --k-final, --step, --rotations or --prealign ask for zoomout)")
     g.add_argument("--k-final", type=int, metavar="K",
                    help=f"size after ZoomOut (default {r['classical']['k_final']}; with --model min(200, max(100, 2k)) "
                         "for the model's k)")
@@ -491,7 +493,8 @@ def _basis_size(args: argparse.Namespace) -> int:
     if getattr(args, "partial", None):
         return max(PARTIAL_BASIS, args.k_final or 0)
     if args.model is not None:
-        return max(MODEL_BASIS_GUESS, args.k_final or 0)
+        zoomout = resolve_options(True, _match_kwargs(args))["refine"] == "zoomout"
+        return max(MODEL_BASIS_GUESS if zoomout else MODEL_EIG_GUESS, args.k_final or 0)
     return classical_basis_size(resolve_options(False, _match_kwargs(args)))
 
 

@@ -20,11 +20,35 @@ INPUTS = ("xyz", "wks", "xyz+wks")
 #: Options of the learned path and their defaults (``k``: the model's; ``up_axis``: the model's).
 MODEL_DEFAULTS = dict(k=None, finetune_steps=0, finetune_lr=None, rotations=1, up_axis=None, prealign=False,
                       with_classical=False)
-#: ZoomOut's defaults on each path (``"auto"``: from the model's size, :func:`zoomout_size`).
+#: ZoomOut's defaults on each path (``"auto"``: from the model's size, :func:`zoomout_size`); a
+#: model's maps are refined by ZoomOut when it is asked for (:func:`default_refinement`).
 REFINE_DEFAULTS = {"classical": dict(k_final=100, step=5), "model": dict(k_final="auto", step=5)}
-#: The basis a shipped-size model needs at most with ZoomOut's default sizes (the command line
-#: starts solving it while torch loads).
+#: Refinements of a map: ZoomOut, spectral ICP, none, or (with a model) the network's features
+#: beside the spectral coordinates at the map's own size (:func:`torchfmap.classical.feature_refine`).
+REFINEMENTS = ("zoomout", "icp", "none", "features")
+#: Shapes of up to this many vertices have a model's map refined with its features at full
+#: resolution throughout; larger ones run all iterations but the last on ZoomOut's samples (the
+#: cost grows as n_x n_y: about 1 s for five iterations at 5k vertices on 2 cores).
+FEATURE_REFINE_FULL = 10000
+#: The basis a shipped-size model needs at most with ZoomOut's default sizes, and without ZoomOut
+#: (its eigenpairs, ``k_eig``): the command line starts solving it while the model loads.
 MODEL_BASIS_GUESS = 200
+MODEL_EIG_GUESS = 128
+
+
+def default_refinement(with_model: bool, given: dict[str, Any]) -> str:
+    """The refinement when none is given: for a model, its network's features
+    (:func:`~torchfmap.classical.feature_refine`; FAUST_r, all 380 test pairs: 1.56 against 1.68
+    by ZoomOut to 200 and 1.66 for the network alone, benchmarks/RESULTS.md), unless an option
+    given belongs to ZoomOut (k_final, step) or compares orientations after it (rotations,
+    prealign); for the classical pipeline, ZoomOut. (A mesh-trained model between point clouds,
+    and a model reading cut contacts on one, are refined by ZoomOut too: :func:`torchfmap.match`
+    decides that once it has read the model.)"""
+    if not with_model or any(given.get(n) is not None for n in ("k_final", "step")):
+        return "zoomout"
+    if int(given.get("rotations") or 1) > 1 or given.get("prealign"):
+        return "zoomout"
+    return "features"
 
 
 def resolve_options(with_model: bool, given: dict[str, Any]) -> dict[str, Any]:
@@ -38,12 +62,14 @@ def resolve_options(with_model: bool, given: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(f"option {name} applies to the {'classical pipeline' if with_model else 'learned path'}"
                              f" only, not to {'a model' if with_model else 'the classical pipeline (no model given)'}")
     opts = {**(MODEL_DEFAULTS if with_model else CLASSICAL_DEFAULTS), **REFINE_DEFAULTS[path],
-            "refine": "zoomout", "zoomout_samples": 1500, "icp_iters": None}
+            "refine": default_refinement(with_model, given), "zoomout_samples": 1500, "icp_iters": None}
     opts.update({k: v for k, v in given.items() if v is not None and k not in wrong})
     if not with_model and opts["basis"] not in MATCH_BASES:
         raise ValueError(f"unknown basis {opts['basis']!r} for matching (expected one of {', '.join(MATCH_BASES)})")
-    if opts["refine"] not in ("zoomout", "icp", "none"):
-        raise ValueError(f"unknown refinement {opts['refine']!r} (expected 'zoomout', 'icp' or 'none')")
+    if opts["refine"] not in REFINEMENTS:
+        raise ValueError(f"unknown refinement {opts['refine']!r} (expected one of {', '.join(map(repr, REFINEMENTS))})")
+    if opts["refine"] == "features" and not with_model:
+        raise ValueError("refine='features' refines a learned map with the network's features; it needs a model")
     if opts["refine"] != "icp" and given.get("icp_iters") is not None:
         raise ValueError("option icp_iters applies to refine='icp' only")
     if opts["refine"] != "zoomout":
@@ -106,9 +132,10 @@ def check_partial_options(given: dict[str, Any], landmarks: bool = False) -> Non
         if value is not None and name not in PARTIAL_OPTIONS:
             raise ValueError(f"option {name} does not apply to partial matching (it has its own energy; "
                              f"options there: k_init, k_final, step, refine)")
-    if given.get("refine") == "icp":
+    wrong = {"icp": "by ICP", "features": "with a network's features"}.get(given.get("refine"))
+    if wrong:
         raise ValueError("partial matching refines by ZoomOut restricted to the estimated region, or not at all "
-                         "(refine='zoomout' or 'none'), not by ICP")
+                         f"(refine='zoomout' or 'none'), not {wrong}")
     if landmarks:
         raise ValueError("option landmarks does not apply to partial matching yet")
 

@@ -32,8 +32,9 @@ import numpy as np
 
 from . import classical as cl
 from .defaults import (CLASSICAL_DEFAULTS, LANDMARK_K_INIT, MODEL_DEFAULTS, PARTIAL_BASIS, PARTIAL_GEODESIC_ITERS,
-                       CUT_CLOUD_REZOOM_FROM, PARTIAL_K_FINAL, PARTIAL_K_INIT, POINT_CLOUD_REZOOM_FROM, REFINE_DEFAULTS,
-                       check_partial_options, classical_basis_size, init_sizes, resolve_options, zoomout_size)
+                       CUT_CLOUD_REZOOM_FROM, FEATURE_REFINE_FULL, PARTIAL_K_FINAL, PARTIAL_K_INIT,
+                       POINT_CLOUD_REZOOM_FROM, REFINE_DEFAULTS, check_partial_options, classical_basis_size,
+                       init_sizes, resolve_options, zoomout_size)
 from .frozen import FrozenModel, load_frozen, network_arrays
 from .prepared import PreparedShape, ensure_bases, landmark_vertices, prepare
 from .shape import Shape
@@ -126,7 +127,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     finetune_lr (test-time adaptation, :func:`~torchfmap.adaptation.adapt`: at most this many
     Adam steps of the unsupervised loss on a copy, lr default 1e-3, keeping the weights whose maps
     score best without ground truth; the adapted map then competes with the original one after
-    ZoomOut, so adaptation never replaces a map it scores worse),
+    refinement, so adaptation never replaces a map it scores worse),
     rotations (test-time search over ``rotations`` orientations of each shape about ``up_axis``,
     for models that read coordinates; default axis: the one the model was trained with),
     prealign (for models that read coordinates, shapes in any orientation: the six best rigid ICP
@@ -140,9 +141,13 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     without and is not trilaterated); the smallest ``‖CᵀC − I‖`` is kept (``MatchResult.scores``:
     ``"model"``, ``"adapted"``, ``"rotated<i>"``/``"prealigned<i>"``, each also ``"…+geodesic"``).
 
-    Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``), k_final (ZoomOut's final size;
-    100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for a model), step (5 on
-    both paths), zoomout_samples (farthest-point samples per shape for the
+    Refinement: refine (``"zoomout"``, ``"icp"``, ``"none"``, or with a model ``"features"``: the
+    network's map at its own size, point maps read from its features beside the spectral
+    coordinates, :func:`~torchfmap.classical.feature_refine`; the default with a model, unless
+    k_final, step, rotations or prealign ask for ZoomOut (:func:`~torchfmap.defaults.default_refinement`)
+    or the model is trained on meshes or reads cut contacts and meets a point cloud), k_final
+    (ZoomOut's final size; 100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for
+    a model), step (5 on both paths), zoomout_samples (farthest-point samples per shape for the
     intermediate ZoomOut iterations; ``None``: all vertices), icp_iters.
 
     landmarks: ``[L, 2]`` integer pairs ``(i, j)``: source vertex ``i`` corresponds to target
@@ -184,6 +189,7 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     if partial:
         check_partial_options(given, landmarks is not None)
         given["k_init"] = None  # the partial solve reads it below, not as a classical option
+        given["refine"] = given["refine"] or "zoomout"  # its own ZoomOut, restricted to the region
     if landmarks is not None and model is None and given["k_init"] is None:
         given["k_init"] = LANDMARK_K_INIT
     o = resolve_options(model is not None, given)
@@ -208,13 +214,11 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     frozen = net = None
     if model is not None:
         frozen = None if model_needs_torch(o) else load_frozen(model)
+        net = frozen if frozen is not None else _torch_model(model)
+        if refine is None and _zoomout_by_default(net.config, X, Y):
+            o["refine"] = "zoomout"
         if frozen is not None and _repairs_point_clouds(frozen.config, o["refine"] == "zoomout", X, Y):
-            frozen = None  # the geodesic repair of a mesh model's maps on point clouds runs on torch
-        net = frozen
-        if net is None:
-            from .learned import load_model
-
-            net = load_model(model)
+            frozen, net = None, _torch_model(model)  # that repair runs on torch
         # point clouds read through the Laplacian the model was trained on
         n_cloud = int(net.config.get("cloud_neighbors", X.cloud_neighbors))
         contacts = bool(net.config.get("cloud_contacts", False))
@@ -235,6 +239,13 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         pairs = np.asarray(landmarks, dtype=np.int64)
         res.p2p_s2t[pairs[:, 0]] = pairs[:, 1]
     return res
+
+
+def _torch_model(model: Any) -> torch.nn.Module:
+    """The torch model of ``model`` (a name, a path or an ``FMapNet``), torch imported only here."""
+    from .learned import load_model
+
+    return load_model(model)
 
 
 def _at_scale(source: Any, full: PreparedShape, cache: bool) -> PreparedShape:
@@ -373,6 +384,13 @@ def _sample_sets(X: PreparedShape, Y: PreparedShape, n: int | None) -> tuple[np.
     return X.samples(n), Y.samples(n)
 
 
+def _feature_samples(X: PreparedShape, Y: PreparedShape, n: int | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The samples :func:`~torchfmap.classical.feature_refine` runs its first iterations on: none
+    up to :data:`~torchfmap.defaults.FEATURE_REFINE_FULL` vertices a shape (on 20 FAUST_r test
+    pairs, 1500 samples cost 0.02 in the mean), else ZoomOut's."""
+    return None if max(X.n_verts, Y.n_verts) <= FEATURE_REFINE_FULL else _sample_sets(X, Y, n)
+
+
 def _classical_bases(X: PreparedShape, Y: PreparedShape, name: str, k: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """``[(evals, evecs, mass)]`` of X and Y with ``k`` functions, in the basis ``name``."""
     if name == "laplacian":
@@ -450,6 +468,16 @@ def model_needs_torch(o: dict[str, Any]) -> bool:
     return bool(o["finetune_steps"] > 0 or int(o["rotations"]) > 1 or o["prealign"] or o["with_classical"])
 
 
+def _zoomout_by_default(cfg: dict[str, Any], X: PreparedShape, Y: PreparedShape) -> bool:
+    """Whether a model's map is refined by ZoomOut when no refinement is given, rather than with
+    its features: for a mesh-trained model between point clouds (the geodesic repair of its maps
+    follows ZoomOut) and for a model reading cut contacts on a point cloud (ZoomOut restarts in the
+    uncut bases, :func:`_refinement_shapes`, as measured; the features' refinement in the cut bases
+    is not measured)."""
+    cut = bool(cfg.get("cloud_contacts", False)) and (X.faces is None or Y.faces is None)
+    return cut or _repairs_point_clouds(cfg, True, X, Y)
+
+
 def _repairs_point_clouds(cfg: dict[str, Any], zoomout: bool, X: PreparedShape, Y: PreparedShape) -> bool:
     """Whether a model's maps after ZoomOut also compete geodesically trilaterated: a mesh-trained
     model (``cfg["shapes"]``) with a point cloud on either side."""
@@ -486,7 +514,11 @@ def _frozen(X: PreparedShape, Y: PreparedShape, model: FrozenModel, o: dict[str,
     tick("features")
     C = model.fmap(fx, fy, x, y, k)
     tick("fmap")
-    if zoom is None:
+    if o["refine"] == "features":
+        C, p2p = cl.feature_refine(C, x["evecs"][:, :k], y["evecs"][:, :k], y["mass"], fx, fy,
+                                   samples=_feature_samples(X, Y, o["zoomout_samples"]))
+        tick("refine")
+    elif zoom is None:
         p2p = cl.adjoint_pointmap(C, x["evecs"][:, :k], y["evecs"][:, :k])
         tick("pointmap")
     else:
@@ -529,7 +561,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     from .fmap.convert import adjoint_fmap_to_pointmap
     from .fmap.distances import heat_solver
     from .fmap.quality import select_pointmap
-    from .fmap.refine import zoomout
+    from .fmap.refine import feature_refine, zoomout
 
     cfg = net.config
     k, k_eig, zoom = _model_sizes(cfg, o)
@@ -566,12 +598,12 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         fx, fy = net.features(x), net.features(y)
         tick("features")
         C = net.fmaps(fx, fy, x, y, k=k, both=False)[0]
-        candidates, names = [C], ["model"]
+        candidates, names, features = [C], ["model"], [(fx, fy)]
         if adapted is not None and adapted.improved:
             # The adapted map is one more candidate: the selection below keeps the original map
             # when adaptation made it worse by the same ground-truth-free score.
-            candidates.append(adapted.net.fmaps(adapted.net.features(x), adapted.net.features(y), x, y, k=k,
-                                                both=False)[0])
+            features.append((adapted.net.features(x), adapted.net.features(y)))
+            candidates.append(adapted.net.fmaps(*features[-1], x, y, k=k, both=False)[0])
             names.append("adapted")
         turned = []
         if rotations > 1:
@@ -600,7 +632,13 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
         p2ps, phi_x, phi_y, mass_y = [p for _, p in refined], bx.evecs, by.evecs, by.mass
     else:
         phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
-        refined = [(c, adjoint_fmap_to_pointmap(c, phi_x, phi_y)) for c in candidates]
+        if o["refine"] == "features":  # rotations and prealignment, refused without ZoomOut, add no candidates
+            samples = _feature_samples(X, Y, o["zoomout_samples"])
+            samples = None if samples is None else tuple(torch.as_tensor(i, device=device) for i in samples)
+            refined = [feature_refine(c, phi_x, phi_y, mass_y, f[0], g[0], samples=samples)
+                       for c, (f, g) in zip(candidates, features)]
+        else:
+            refined = [(c, adjoint_fmap_to_pointmap(c, phi_x, phi_y)) for c in candidates]
         p2ps = [p for _, p in refined]
     if _repairs_point_clouds(cfg, zoom is not None, X, Y):
         # On a point cloud the mesh-trained features misplace whole regions (the point-cloud

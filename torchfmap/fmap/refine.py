@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import torch
 
-from ..classical import zoomout_iterations
-from .convert import adjoint_fmap_to_pointmap, fmap_to_pointmap, pointmap_to_fmap
+from ..classical import FEATURE_REFINE_ITERS, FEATURE_REFINE_WEIGHT, feature_iterations, zoomout_iterations
+from .convert import _check, adjoint_fmap_to_pointmap, fmap_to_pointmap, knn, pointmap_to_fmap
 
-__all__ = ["icp_refine", "zoomout"]
+__all__ = ["icp_refine", "zoomout", "feature_refine"]
 
 
 def icp_refine(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, n_iter: int = 10, tol: float = 1e-10) -> torch.Tensor:
@@ -92,3 +92,22 @@ def zoomout(
     C, p2p = zoomout_iterations(C_xy, (phi_x, phi_y, m_y, fixed_s), (evecs_x, evecs_y, mass_y, fixed), k_final, step,
                                 convert, pointmap_to_fmap, resample=samples is not None)
     return (C, p2p) if return_p2p else C
+
+
+def feature_refine(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, mass_y: torch.Tensor,
+                   feat_x: torch.Tensor, feat_y: torch.Tensor, iters: int = FEATURE_REFINE_ITERS,
+                   weight: float = FEATURE_REFINE_WEIGHT,
+                   samples: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A network's map refined at its own size with the features it was solved from:
+    ``(C_xy [k_y, k_x], p2p_yx [n_y])``; the torch twin of :func:`torchfmap.classical.feature_refine`
+    (which says why and how), on the inputs' device.
+
+    Args:
+        C_xy: ``[k_y, k_x]``; evecs_x ``[n_x, ≥k_x]``; evecs_y ``[n_y, ≥k_y]``; mass_y ``[n_y]``;
+        feat_x, feat_y: ``[n_x, d]``, ``[n_y, d]``; iters: point-map extractions; weight: the
+            features' RMS row norm relative to that of ``Φ_y[:, :k_y]``; samples: ``(idx_x, idx_y)``
+            vertex subsets for all iterations but the last.
+    """
+    _check(C_xy, evecs_x, evecs_y)
+    return feature_iterations(C_xy, evecs_x, evecs_y, mass_y, feat_x, feat_y, iters, weight, samples,
+                              lambda q, r: knn(q, r)[1], pointmap_to_fmap, lambda parts: torch.cat(parts, 1))
