@@ -203,6 +203,10 @@ def test_model_path_holds_landmarks(tmp_cache):
     np.testing.assert_array_equal(res.p2p_s2t[lm[:, 0]], lm[:, 1])
     free = tfm.match(a, b, model=net, k_final=40)
     assert not np.array_equal(free.p2p_s2t[lm[:, 0]], lm[:, 1])
+    # Landmarks make ZoomOut a model's default refinement (the features' refinement keeps the
+    # network's size): its map has ZoomOut's size.
+    assert tfm.match(a, b, model=net, landmarks=lm).fmap_t2s.shape[0] > 12
+    assert tfm.match(a, b, model=net).fmap_t2s.shape[0] == 12
 
 
 def test_zoomout_holds_landmarks_with_and_without_samples(make_bumpy_sphere):

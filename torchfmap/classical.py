@@ -413,8 +413,9 @@ def feature_refine(C_xy: np.ndarray, evecs_x: np.ndarray, evecs_y: np.ndarray, m
     Each iteration matches the rows of ``[Φ_y, w F_y]`` to those of ``[Φ_x C_xyᵀ, w F_x]`` (the
     adjoint point map of :func:`adjoint_pointmap` with the features beside the spectral
     coordinates) and projects the point map back. ZoomOut, spectral only, drifts from the best map
-    a basis holds (FAUST_r: the least-squares map of the ground truth at k = 128 measures 1.07,
-    1.30 after ZoomOut to 200); the features hold the map where the network put each point.
+    a basis holds (20 FAUST_r test pairs: the least-squares map of the ground truth at k = 128
+    measures 1.11, and 1.41 after ZoomOut to 200); the features hold each point where the network
+    put it.
 
     Args:
         C_xy: ``[k_y, k_x]``; evecs_x ``[n_x, ≥k_x]``; evecs_y ``[n_y, ≥k_y]``; mass_y ``[n_y]``.

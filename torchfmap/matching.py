@@ -145,10 +145,12 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
     network's map at its own size, point maps read from its features beside the spectral
     coordinates, :func:`~torchfmap.classical.feature_refine`; the default with a model, unless
     k_final, step, rotations or prealign ask for ZoomOut (:func:`~torchfmap.defaults.default_refinement`)
-    or the model is trained on meshes or reads cut contacts and meets a point cloud), k_final
-    (ZoomOut's final size; 100 classical, ``"auto"`` = :func:`~torchfmap.learned.zoomout_size` for
-    a model), step (5 on both paths), zoomout_samples (farthest-point samples per shape for the
-    intermediate ZoomOut iterations; ``None``: all vertices), icp_iters.
+    or landmarks are given or the model is trained on meshes or reads cut contacts and meets a
+    point cloud), k_final (ZoomOut's final size; 100 classical, ``"auto"`` =
+    :func:`~torchfmap.learned.zoomout_size` for a model), step (5 on both paths), zoomout_samples
+    (farthest-point samples per shape for the intermediate ZoomOut iterations and, on shapes of
+    more than :data:`~torchfmap.defaults.FEATURE_REFINE_FULL` vertices, the features' ones;
+    ``None``: all vertices), icp_iters.
 
     landmarks: ``[L, 2]`` integer pairs ``(i, j)``: source vertex ``i`` corresponds to target
         vertex ``j`` (0-based, vertices as given). On the classical path they add landmark wave
@@ -192,6 +194,8 @@ def match(source: Any, target: Any, model: Any = None, *, descriptors: str | Non
         given["refine"] = given["refine"] or "zoomout"  # its own ZoomOut, restricted to the region
     if landmarks is not None and model is None and given["k_init"] is None:
         given["k_init"] = LANDMARK_K_INIT
+    if landmarks is not None and model is not None and refine is None:
+        given["refine"] = "zoomout"  # which holds them through its iterations (measured with them: README)
     o = resolve_options(model is not None, given)
     tick = StageTimer(verbose)
     if partial:
