@@ -304,8 +304,9 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help="also run the classical pipeline and keep the map closer to an isometry (smaller ||C^T C - I||)")
     g = p.add_argument_group("refinement (both paths)")
     g.add_argument("--refine", choices=list(REFINEMENTS),
-                   help="refinement (default: zoomout; with --model, features, the network's map refined with its "
-                        "features, unless --k-final, --step, --rotations or --prealign ask for zoomout)")
+                   help="refinement (default zoomout; with --model, features: the network's map refined with its "
+                        "features, unless --k-final, --step, --rotations, --prealign or --landmarks ask for zoomout "
+                        "or a mesh-trained model meets a point cloud)")
     g.add_argument("--k-final", type=int, metavar="K",
                    help=f"size after ZoomOut (default {r['classical']['k_final']}; with --model min(200, max(100, 2k)) "
                         "for the model's k)")
@@ -493,7 +494,8 @@ def _basis_size(args: argparse.Namespace) -> int:
     if getattr(args, "partial", None):
         return max(PARTIAL_BASIS, args.k_final or 0)
     if args.model is not None:
-        zoomout = resolve_options(True, _match_kwargs(args))["refine"] == "zoomout"
+        zoomout = (resolve_options(True, _match_kwargs(args))["refine"] == "zoomout"
+                   or getattr(args, "landmarks", None) is not None)
         return max(MODEL_BASIS_GUESS if zoomout else MODEL_EIG_GUESS, args.k_final or 0)
     return classical_basis_size(resolve_options(False, _match_kwargs(args)))
 

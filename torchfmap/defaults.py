@@ -41,9 +41,10 @@ def default_refinement(with_model: bool, given: dict[str, Any]) -> str:
     (:func:`~torchfmap.classical.feature_refine`; FAUST_r, all 380 test pairs: 1.56 against 1.68
     by ZoomOut to 200 and 1.66 for the network alone, benchmarks/RESULTS.md), unless an option
     given belongs to ZoomOut (k_final, step) or compares orientations after it (rotations,
-    prealign); for the classical pipeline, ZoomOut. (A mesh-trained model between point clouds,
-    and a model reading cut contacts on one, are refined by ZoomOut too: :func:`torchfmap.match`
-    decides that once it has read the model.)"""
+    prealign); for the classical pipeline, ZoomOut. (A model is refined by ZoomOut too with
+    landmarks, which ZoomOut holds, and where a mesh-trained model meets a point cloud or a model
+    reading cut contacts meets one: :func:`torchfmap.match` decides that once it has the landmarks
+    and the model.)"""
     if not with_model or any(given.get(n) is not None for n in ("k_final", "step")):
         return "zoomout"
     if int(given.get("rotations") or 1) > 1 or given.get("prealign"):
