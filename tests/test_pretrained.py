@@ -87,7 +87,7 @@ def test_feature_refinement_improves_the_networks_map(faust_dir: Path):
             res = match_with_model(sa, sb, model, refine=how)
             err[how, isinstance(model, str)] = evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean()
     for frozen in (True, False):
-        assert err["features", frozen] < err["none", frozen] - 0.001, err
+        assert err["features", frozen] < err["none", frozen] - 0.001, err  # by 0.1 (×100) at least
     assert abs(err["features", True] - err["features", False]) < 5e-4, err
 
 
