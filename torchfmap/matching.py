@@ -590,6 +590,10 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     tick("bases")
     param = next(net.parameters())
     dtype, device = param.dtype, param.device
+
+    def on_device(sets: tuple[np.ndarray, np.ndarray] | None) -> tuple[torch.Tensor, torch.Tensor] | None:
+        return None if sets is None else tuple(torch.as_tensor(i, device=device) for i in sets)
+
     x, y = (network_side(s, cfg["input"], cfg["n_wks"], k_eig, dtype=dtype, device=device) for s in (X, Y))
     tick("operators")
     adapted = None
@@ -628,8 +632,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
             phi_x, phi_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k]
             p2ps = [adjoint_fmap_to_pointmap(c, phi_x, phi_y) for c in candidates]
             candidates = [pointmap_to_fmap(p, bx.evecs[:, :k0], by.evecs[:, :k0], by.mass) for p in p2ps]
-        samples = _sample_sets(X, Y, o["zoomout_samples"])
-        samples = None if samples is None else tuple(torch.as_tensor(i, device=device) for i in samples)
+        samples = on_device(_sample_sets(X, Y, o["zoomout_samples"]))
         held = None if lm is None else (torch.as_tensor(lm[1], device=device), torch.as_tensor(lm[0], device=device))
         refined = [zoomout(c, bx.evecs, by.evecs, by.mass, k_final=zoom, step=int(o["step"]), samples=samples,
                            landmarks=held, return_p2p=True) for c in candidates]
@@ -637,8 +640,7 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     else:
         phi_x, phi_y, mass_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k], y["mass"][0]
         if o["refine"] == "features":  # rotations and prealignment, refused without ZoomOut, add no candidates
-            samples = _feature_samples(X, Y, o["zoomout_samples"])
-            samples = None if samples is None else tuple(torch.as_tensor(i, device=device) for i in samples)
+            samples = on_device(_feature_samples(X, Y, o["zoomout_samples"]))
             refined = [feature_refine(c, phi_x, phi_y, mass_y, f[0], g[0], samples=samples)
                        for c, (f, g) in zip(candidates, features)]
         else:
