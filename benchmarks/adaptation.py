@@ -48,10 +48,12 @@ from torchfmap.eval import geodesic_error
 from torchfmap.shape import ShapeWarning
 
 
-def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, shapes: range = range(80, 100)):
+def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, shapes: range = range(80, 100),
+          skip: int = 0):
     """``(set, name, source, target, corr_source, corr_target, measured_on)`` for every pair to run
-    (``measured_on``: the shape whose geodesics measure the errors; ``shapes``: the FAUST_r ids paired)."""
-    faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in shapes])][::every][:limit]
+    (``measured_on``: the shape whose geodesics measure the errors; ``shapes``: the FAUST_r ids paired;
+    ``skip``: the first pairs of the selection left out, to split a run between processes)."""
+    faust = [(a, b) for a, b in all_pairs([f"tr_reg_{i:03d}" for i in shapes])][::every][skip:skip + limit]
     decimated: dict[str, tuple] = {}
 
     def decimate(name: str, shape, corr):
@@ -88,6 +90,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--every", type=int, default=47)
     ap.add_argument("--limit", type=int, default=8)
+    ap.add_argument("--skip", type=int, default=0, help="leave out the first N selected pairs (split a run)")
     ap.add_argument("--sets", default="faust,pointcloud,synthetic")
     ap.add_argument("--out", default="runs/bench/adaptation.jsonl")
     ap.add_argument("--pc-heat", action="store_true", help="measure point-cloud maps by heat geodesics on the point cloud")
@@ -106,7 +109,7 @@ def main() -> int:
     model = tfm.load_model(args.model)
     with open(args.out, "a") as out:
         for kind, name, sa, sb, ca, cb, on in cases(args.sets.split(","), data, args.every, args.limit, args.pc_heat,
-                                                             range(first, last + 1)):
+                                                             range(first, last + 1), args.skip):
             for steps in (0, args.steps):
                 if (kind, name, steps, args.refine) in done:
                     continue

@@ -342,6 +342,14 @@ def test_fmap_loss_total_and_terms():
     assert set(terms3) == {"bij", "orth"}
     _, terms4 = L.FMapLoss()(C_xy, C_yx, C_soft_xy=Cs_xy)
     torch.testing.assert_close(terms4["couple"], L.coupling_loss(C_xy, Cs_xy).detach())
+    # the self-refinement term reads its targets like the coupling, and sends them no gradient
+    Cr_xy, Cr_yx = rand(2, 3, 4, g=g, requires_grad=True), rand(2, 4, 3, g=g, requires_grad=True)
+    total5, terms5 = L.FMapLoss(w_bij=0.0, w_orth=0.0, w_couple=0.0, w_refine=0.5)(
+        C_xy, C_yx, C_ref_xy=Cr_xy, C_ref_yx=Cr_yx)
+    assert set(terms5) == {"refine"}
+    torch.testing.assert_close(total5, 0.5 * (L.coupling_loss(C_xy, Cr_xy) + L.coupling_loss(C_yx, Cr_yx)))
+    total5.backward()
+    assert Cr_xy.grad is None and Cr_yx.grad is None
 
 
 def test_fmap_loss_zero_at_isometry(spheres):

@@ -252,6 +252,34 @@ def test_smoke_training_decreases_loss_and_reloads(tmp_cache, tmp_path):
     assert m.hparams.k == cfg["model"]["k"] and m.config["k_eig"] == cfg["data"]["k_eig"]
 
 
+def test_self_refinement_targets_repair_a_noisy_map_and_train(tmp_cache, tmp_path):
+    """The self-refinement term's targets are the matcher's feature refinement of the network's
+    maps: on a shape matched to itself through a noisy C, with its positions as the features
+    (exact for a self-map), the target is nearer the identity; a smoke run logs the term."""
+    from torchfmap.fmap import feature_refine
+
+    dm = smoke_datamodule()
+    dm.prepare_data()
+    dm.setup("fit")
+    x = collate_pair([dm.train_dataset()[0]])["x"]
+    k, n = 12, x["evecs"].shape[1]
+    feat = (x["verts"] - x["verts"].mean(1, keepdim=True)).to(x["evecs"].dtype)
+    C0 = torch.eye(k, dtype=feat.dtype) + 0.3 * torch.randn(k, k, generator=torch.Generator().manual_seed(0),
+                                                            dtype=feat.dtype)
+    net = FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=k, w_refine=1.0, n_refine=n)
+    C_xy, C_yx = net.refined_fmaps(feat, feat, x, x, C0[None], C0.T[None])
+    assert C_xy.shape == (1, k, k) and not C_xy.requires_grad
+    eye = torch.eye(k, dtype=feat.dtype)
+    # measured: 0.002 against 1.06 for C0 (Frobenius distance to the identity over that of I)
+    assert torch.linalg.norm(C_xy[0] - eye) < 0.1 * torch.linalg.norm(C0 - eye)
+    ev = x["evecs"][0, :, :k]
+    torch.testing.assert_close(C_xy[0], feature_refine(C0, ev, ev, None, feat[0], feat[0])[0])
+    s = fit(smoke_config("model.w_refine=1.0", "model.n_refine=200", "trainer.max_steps=6"), out=tmp_path / "run",
+            quiet=True)
+    refine = [v for _, v in logged(s, "train/refine")]
+    assert len(refine) >= 1 and all(np.isfinite(refine)) and min(refine) > 0
+
+
 def test_resume_continues_from_its_step(tmp_cache, tmp_path):
     out = tmp_path / "run"
     first = fit(smoke_config("trainer.max_steps=6", "trainer.val_check_interval=3"), out=out, quiet=True)

@@ -32,6 +32,7 @@ model:
   w_orth: 1.0
   w_lap: 0.0
   w_couple: 1.0
+  w_refine: 0.0                         # C pulled to its features' refinement: 1.64 vs 1.59 (fine-tuning)
   tau: 0.07
   n_soft: 500                           # vertices per shape for the soft coupling term (1500: slower; 3.61 vs 3.10 at step 500)
   lr: 1.0e-3

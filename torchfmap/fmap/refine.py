@@ -94,7 +94,7 @@ def zoomout(
     return (C, p2p) if return_p2p else C
 
 
-def feature_refine(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, mass_y: torch.Tensor,
+def feature_refine(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, mass_y: torch.Tensor | None,
                    feat_x: torch.Tensor, feat_y: torch.Tensor, iters: int = FEATURE_REFINE_ITERS,
                    weight: float = FEATURE_REFINE_WEIGHT,
                    samples: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -103,7 +103,8 @@ def feature_refine(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Ten
     (which says why and how), on the inputs' device.
 
     Args:
-        C_xy: ``[k_y, k_x]``; evecs_x ``[n_x, ≥k_x]``; evecs_y ``[n_y, ≥k_y]``; mass_y ``[n_y]``;
+        C_xy: ``[k_y, k_x]``; evecs_x ``[n_x, ≥k_x]``; evecs_y ``[n_y, ≥k_y]``; mass_y ``[n_y]`` (``None``:
+            the least-squares projection, for bases restricted to samples);
         feat_x, feat_y: ``[n_x, d]``, ``[n_y, d]``; iters: point-map extractions; weight: the
             features' RMS row norm relative to that of ``Φ_y[:, :k_y]``; samples: ``(idx_x, idx_y)``
             vertex subsets for all iterations but the last.

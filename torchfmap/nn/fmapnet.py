@@ -78,6 +78,9 @@ class FMapNet(torch.nn.Module):
             for this model.
         cloud_contacts: whether those Laplacians had their contacts cut (``data.cloud_contacts``,
             :func:`torchfmap.contacts.cut_contacts`); :func:`torchfmap.match` does the same.
+        w_refine, n_refine: weight of the self-refinement term (0: off), which pulls ``C_xy`` and
+            ``C_yx`` towards the maps the matcher's default refinement makes of them with the
+            network's own features (:meth:`refined_fmaps`, on ``n_refine`` random vertices per shape).
     """
 
     def __init__(self, input: str = "xyz", n_wks: int = 128, k_eig: int = 128, network: str = "diffusionnet",
@@ -86,7 +89,7 @@ class FMapNet(torch.nn.Module):
                  w_lap: float = 0.0, w_couple: float = 1.0, tau: float = 0.07, n_soft: int | None = None,
                  soft_chunk: int = 2048, up_axis: str = "z", lap_mask: str = "difference",
                  w_partial_orth: float = 1.0, shapes: str = "mesh", cloud_neighbors: int = CLOUD_NEIGHBORS,
-                 cloud_contacts: bool = False) -> None:
+                 cloud_contacts: bool = False, w_refine: float = 0.0, n_refine: int = 1000) -> None:
         super().__init__()
         if k > k_eig:
             raise ValueError(f"k={k} functional-map size exceeds k_eig={k_eig} eigenpairs")
@@ -94,12 +97,13 @@ class FMapNet(torch.nn.Module):
             raise ValueError(f"unknown shapes {shapes!r} (expected 'mesh' or 'pointcloud')")
         self.config = dict(input=input, n_wks=int(n_wks), k_eig=int(k_eig), k=int(k), lam=float(lam), mask=mask,
                            tau=float(tau), n_soft=n_soft, soft_chunk=int(soft_chunk), up_axis=up_axis, shapes=shapes,
-                           cloud_neighbors=int(cloud_neighbors), cloud_contacts=bool(cloud_contacts))
+                           cloud_neighbors=int(cloud_neighbors), cloud_contacts=bool(cloud_contacts),
+                           n_refine=int(n_refine))
         self.net = build_network(network, input_channels(input, n_wks), out_channels, width, n_blocks, dropout, n_layers)
         if lap_mask not in ("difference", "resolvent"):
             raise ValueError(f"unknown lap_mask {lap_mask!r} (expected 'difference' or 'resolvent')")
         self.loss_fn = FMapLoss(w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, lap_mask=lap_mask,
-                                w_partial_orth=w_partial_orth)
+                                w_partial_orth=w_partial_orth, w_refine=w_refine)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "FMapNet":
@@ -133,8 +137,8 @@ class FMapNet(torch.nn.Module):
                 return regularized_fmap_pair(cx, cy, ex, ey, cfg["lam"], cfg["mask"])
             return regularized_fmap(cx, cy, ex, ey, cfg["lam"], cfg["mask"])
 
-    def _subsample(self, n: int, device: torch.device) -> torch.Tensor | None:
-        m = self.config["n_soft"]
+    def _subsample(self, n: int, device: torch.device, m: int | None = None) -> torch.Tensor | None:
+        m = self.config["n_soft"] if m is None else m
         if not m or m >= n:
             return None
         return torch.randperm(n, device=device)[: int(m)]
@@ -173,8 +177,32 @@ class FMapNet(torch.nn.Module):
         soft = (None, None)
         if self.loss_fn.weights["couple"]:
             soft = self.soft_fmaps(fx, fy, x, y)
+        refined = (None, None)
+        if self.loss_fn.weights["refine"]:
+            refined = self.refined_fmaps(fx, fy, x, y, C_xy, C_yx)
         k = self.config["k"]
-        return self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft)
+        return self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft, *refined)
+
+    @torch.no_grad()
+    def refined_fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, C_xy: torch.Tensor,
+                      C_yx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(C_xy, C_yx)`` ``[B, k, k]`` refined with the features (:func:`~torchfmap.fmap.feature_refine`,
+        the matcher's default for a model), on ``n_refine`` random vertices per shape (least-squares
+        projection there): the targets of the self-refinement term, without gradient."""
+        from ..fmap.refine import feature_refine
+
+        k = C_xy.shape[-1]
+        out = []
+        for b in range(C_xy.shape[0]):
+            sides = []
+            for feat, s in ((feat_x, x), (feat_y, y)):
+                idx = self._subsample(feat.shape[-2], feat.device, self.config["n_refine"])
+                ev, f = s["evecs"][b, :, :k], feat[b].to(s["evecs"].dtype)
+                sides.append((ev, f) if idx is None else (ev[idx], f[idx]))
+            (ex, fx), (ey, fy) = sides
+            out.append((feature_refine(C_xy[b].detach(), ex, ey, None, fx, fy)[0],
+                        feature_refine(C_yx[b].detach(), ey, ex, None, fy, fx)[0]))
+        return torch.stack([c for c, _ in out]), torch.stack([c for _, c in out])
 
     def _partial_loss(self, fx: torch.Tensor, fy: torch.Tensor, x: Mapping, y: Mapping):
         """The loss of a part ``y`` of a full ``x``: ``C_xy`` (full → part functions), its rank from

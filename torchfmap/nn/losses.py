@@ -102,16 +102,20 @@ class FMapLoss(torch.nn.Module):
     Weights of zero skip a term; ``lap_mask``: the form of the Laplacian term
     (:func:`laplacian_commutativity_loss`); ``w_partial_orth``: the weight of
     :func:`partial_orthogonality_loss` in :meth:`partial`. Expected keyword inputs: ``C_xy``, ``C_yx``, ``evals_x``,
-    ``evals_y`` and, for coupling, ``C_soft_xy`` / ``C_soft_yx``.
+    ``evals_y`` and, for coupling, ``C_soft_xy`` / ``C_soft_yx``; for the self-refinement term
+    (``w_refine``), ``C_ref_xy`` / ``C_ref_yx``: targets without gradient, the network's own maps
+    refined with its features (:meth:`torchfmap.nn.FMapNet.refined_fmaps`), read like the coupling.
     """
 
     def __init__(self, w_bij: float = 1.0, w_orth: float = 1.0, w_lap: float = 0.0, w_couple: float = 1.0,
-                 lap_mask: str = "difference", w_partial_orth: float = 1.0):
+                 lap_mask: str = "difference", w_partial_orth: float = 1.0, w_refine: float = 0.0):
         super().__init__()
-        self.weights = {"bij": w_bij, "orth": w_orth, "lap": w_lap, "couple": w_couple, "partial_orth": w_partial_orth}
+        self.weights = {"bij": w_bij, "orth": w_orth, "lap": w_lap, "couple": w_couple, "partial_orth": w_partial_orth,
+                        "refine": w_refine}
         self.lap_mask = lap_mask
 
-    def forward(self, C_xy, C_yx, evals_x=None, evals_y=None, C_soft_xy=None, C_soft_yx=None):
+    def forward(self, C_xy, C_yx, evals_x=None, evals_y=None, C_soft_xy=None, C_soft_yx=None, C_ref_xy=None,
+                C_ref_yx=None):
         terms: dict[str, torch.Tensor] = {}
         w = self.weights
         if w["bij"]:
@@ -123,6 +127,8 @@ class FMapLoss(torch.nn.Module):
                             + laplacian_commutativity_loss(C_yx, evals_y, evals_x, mask=self.lap_mask))
         if w["couple"] and C_soft_xy is not None:
             terms["couple"] = coupling_loss(C_xy, C_soft_xy) + (coupling_loss(C_yx, C_soft_yx) if C_soft_yx is not None else 0.0)
+        if w["refine"] and C_ref_xy is not None:
+            terms["refine"] = coupling_loss(C_xy, C_ref_xy.detach()) + coupling_loss(C_yx, C_ref_yx.detach())
         return self._total(terms, C_xy)
 
     def partial(self, C_xy, rank, C_soft_xy=None):

@@ -31,7 +31,7 @@ class FMapModule(FMapNet, L.LightningModule):
     Args:
         input, n_wks, k_eig, network, width, n_blocks, out_channels, dropout, n_layers, k, lam,
             mask, w_bij, w_orth, w_lap, w_couple, tau, n_soft, soft_chunk, up_axis, lap_mask,
-            w_partial_orth: the model
+            w_partial_orth, shapes, cloud_neighbors, cloud_contacts, w_refine, n_refine: the model
             (see :class:`~torchfmap.nn.FMapNet`).
         lr, weight_decay: Adam; scheduler: ``"cosine"`` (to ``lr · lr_min_factor`` at the last
             step), ``"step"`` (× ``gamma`` every ``step_size`` steps) or ``"none"``.
@@ -70,6 +70,8 @@ class FMapModule(FMapNet, L.LightningModule):
         shapes: str = "mesh",
         cloud_neighbors: int = CLOUD_NEIGHBORS,
         cloud_contacts: bool = False,
+        w_refine: float = 0.0,
+        n_refine: int = 1000,
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
@@ -78,7 +80,7 @@ class FMapModule(FMapNet, L.LightningModule):
                          w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, tau=tau, n_soft=n_soft,
                          soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask,
                          w_partial_orth=w_partial_orth, shapes=shapes, cloud_neighbors=cloud_neighbors,
-                         cloud_contacts=cloud_contacts)
+                         cloud_contacts=cloud_contacts, w_refine=w_refine, n_refine=n_refine)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0
