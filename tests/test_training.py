@@ -280,6 +280,60 @@ def test_self_refinement_targets_repair_a_noisy_map_and_train(tmp_cache, tmp_pat
     assert len(refine) >= 1 and all(np.isfinite(refine)) and min(refine) > 0
 
 
+def test_teacher_features_guide_the_refinement_term(tmp_cache, tmp_path):
+    """``data.teacher``: each training point cloud carries the teacher's features of the mesh its
+    points come from (the decimated variant's of the decimated mesh), row for row; with
+    ``model.refine_with: teacher`` they, not the network's own, make the refinement term's targets."""
+    from torchfmap.checkpoints import checkpoint_path
+    from torchfmap.features import network_side
+    from torchfmap.fmap import feature_refine
+    from torchfmap.prepared import PreparedShape
+    from torchfmap.shape import load_shape
+
+    dm = smoke_datamodule(shapes_as="pointcloud", discretizations=["decimate+pointcloud"], teacher="pretrained")
+    dm.prepare_data()
+    dm.setup("fit")
+    teacher = FMapModule.from_checkpoint(checkpoint_path("pretrained"))
+    ds = dm._shape_dataset()
+    for key in (dm.train_names[0], f"{dm.train_names[0]}~decimate+pointcloud"):
+        mesh = PreparedShape(load_shape(dm._teacher_mesh(ds, key)))
+        assert mesh.faces is not None
+        with torch.no_grad():
+            want = teacher.features(network_side(mesh, "wks", 128, 128))[0]
+        got = dm.store[key]["teacher"]
+        assert got.shape == (dm.store[key]["verts"].shape[0], want.shape[1])
+        # the cloud's points are the mesh's vertices: same rows, same features
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    assert all("teacher" not in dm.store[n] for n in dm.val_names)
+    batch = collate_pair([dm.train_dataset()[0]])
+    x, y = batch["x"], batch["y"]
+    net = FMapModule(k_eig=24, width=8, n_blocks=1, out_channels=8, k=8, w_refine=1.0, n_refine=10_000,
+                     refine_with="teacher", refine_weight=3.0)
+    fx, fy = net.features(x), net.features(y)
+    C_xy, C_yx = net.fmaps(fx, fy, x, y)
+    ref = net.refined_fmaps(x["teacher"], y["teacher"], x, y, C_xy, C_yx)[0]
+    ev_x, ev_y = x["evecs"][0, :, :8], y["evecs"][0, :, :8]
+    tx, ty = x["teacher"][0].to(ev_x.dtype), y["teacher"][0].to(ev_y.dtype)
+    torch.testing.assert_close(ref[0], feature_refine(C_xy[0].detach(), ev_x, ev_y, None, tx, ty, weight=3.0)[0])
+    _, terms = net.compute_loss(batch)
+    assert terms["refine"] > 0
+    del batch["x"]["teacher"]
+    assert "refine" not in net.compute_loss(batch)[1]  # a pair without the teacher's features skips the term
+    with pytest.raises(ValueError, match="unknown refine_with 'teachers'"):
+        FMapModule(k_eig=24, k=8, refine_with="teachers")
+    with pytest.raises(ValueError, match="does not combine with partial"):
+        smoke_datamodule(teacher="pretrained", partial=["cut"])
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_config_builds_its_data_and_model(path):
+    """Each config's ``data`` and ``model`` sections are options the classes take (a misspelt or
+    removed key fails here, not an hour into a run)."""
+    cfg = load_config(path)
+    PairDataModule(**cfg["data"])
+    FMapModule(**{"k_eig": cfg["data"].get("k_eig", 128), **cfg["model"]})
+
+
 def test_resume_continues_from_its_step(tmp_cache, tmp_path):
     out = tmp_path / "run"
     first = fit(smoke_config("trainer.max_steps=6", "trainer.val_check_interval=3"), out=out, quiet=True)

@@ -30,7 +30,8 @@ PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 #: the face-less point clouds of the FAUST_r vertices (configs/faust_r_points.yaml), then on a
 #: 15- and a 10-neighbour point-cloud Laplacian (configs/faust_r_points_n15.yaml, then
 #: configs/faust_r_points_n10.yaml), then on those clouds and the vertices of the decimated meshes
-#: as clouds (configs/faust_r_points_dec.yaml), for point clouds.
+#: as clouds (configs/faust_r_points_dec.yaml), then distilled from "pretrained" reading the same
+#: shapes' meshes (configs/faust_r_points_teacher.yaml), for point clouds.
 PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt", "faust_r_xyz": "faust_r_xyz.ckpt",
               "pretrained_partial": "faust_r_partial.ckpt", "pretrained_pointcloud": "faust_r_pointcloud.ckpt"}
 

@@ -24,6 +24,7 @@ from typing import Any, Mapping
 
 import torch
 
+from ..classical import FEATURE_REFINE_WEIGHT
 from ..features import input_channels
 from ..operators import CLOUD_NEIGHBORS
 from .functional import regularized_fmap, regularized_fmap_pair, soft_fmap, spectral_projection
@@ -78,9 +79,14 @@ class FMapNet(torch.nn.Module):
             for this model.
         cloud_contacts: whether those Laplacians had their contacts cut (``data.cloud_contacts``,
             :func:`torchfmap.contacts.cut_contacts`); :func:`torchfmap.match` does the same.
-        w_refine, n_refine: weight of the self-refinement term (0: off), which pulls ``C_xy`` and
-            ``C_yx`` towards the maps the matcher's default refinement makes of them with the
-            network's own features (:meth:`refined_fmaps`, on ``n_refine`` random vertices per shape).
+        w_refine, n_refine: weight of the refinement term (0: off), which pulls ``C_xy`` and
+            ``C_yx`` towards the maps the matcher's default refinement makes of them with features
+            (:meth:`refined_fmaps`, on ``n_refine`` random vertices per shape).
+        refine_with: whose features those are: ``"own"`` (the network's: self-refinement) or
+            ``"teacher"`` (the sides' ``teacher`` features, another model's of the same points,
+            ``data.teacher``: distillation; pairs without them skip the term).
+        refine_weight: the features' weight in that refinement, relative to the spectral
+            coordinates' (:func:`~torchfmap.fmap.feature_refine`).
     """
 
     def __init__(self, input: str = "xyz", n_wks: int = 128, k_eig: int = 128, network: str = "diffusionnet",
@@ -89,8 +95,11 @@ class FMapNet(torch.nn.Module):
                  w_lap: float = 0.0, w_couple: float = 1.0, tau: float = 0.07, n_soft: int | None = None,
                  soft_chunk: int = 2048, up_axis: str = "z", lap_mask: str = "difference",
                  w_partial_orth: float = 1.0, shapes: str = "mesh", cloud_neighbors: int = CLOUD_NEIGHBORS,
-                 cloud_contacts: bool = False, w_refine: float = 0.0, n_refine: int = 1000) -> None:
+                 cloud_contacts: bool = False, w_refine: float = 0.0, n_refine: int = 1000, refine_with: str = "own",
+                 refine_weight: float = FEATURE_REFINE_WEIGHT) -> None:
         super().__init__()
+        if refine_with not in ("own", "teacher"):
+            raise ValueError(f"unknown refine_with {refine_with!r} (expected 'own' or 'teacher')")
         if k > k_eig:
             raise ValueError(f"k={k} functional-map size exceeds k_eig={k_eig} eigenpairs")
         if shapes not in ("mesh", "pointcloud"):
@@ -98,7 +107,7 @@ class FMapNet(torch.nn.Module):
         self.config = dict(input=input, n_wks=int(n_wks), k_eig=int(k_eig), k=int(k), lam=float(lam), mask=mask,
                            tau=float(tau), n_soft=n_soft, soft_chunk=int(soft_chunk), up_axis=up_axis, shapes=shapes,
                            cloud_neighbors=int(cloud_neighbors), cloud_contacts=bool(cloud_contacts),
-                           n_refine=int(n_refine))
+                           n_refine=int(n_refine), refine_with=refine_with, refine_weight=float(refine_weight))
         self.net = build_network(network, input_channels(input, n_wks), out_channels, width, n_blocks, dropout, n_layers)
         if lap_mask not in ("difference", "resolvent"):
             raise ValueError(f"unknown lap_mask {lap_mask!r} (expected 'difference' or 'resolvent')")
@@ -178,17 +187,19 @@ class FMapNet(torch.nn.Module):
         if self.loss_fn.weights["couple"]:
             soft = self.soft_fmaps(fx, fy, x, y)
         refined = (None, None)
-        if self.loss_fn.weights["refine"]:
-            refined = self.refined_fmaps(fx, fy, x, y, C_xy, C_yx)
+        guide = (fx, fy) if self.config["refine_with"] == "own" else (x.get("teacher"), y.get("teacher"))
+        if self.loss_fn.weights["refine"] and guide[0] is not None and guide[1] is not None:
+            refined = self.refined_fmaps(*guide, x, y, C_xy, C_yx)
         k = self.config["k"]
         return self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft, *refined)
 
     @torch.no_grad()
     def refined_fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, C_xy: torch.Tensor,
                       C_yx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(C_xy, C_yx)`` ``[B, k, k]`` refined with the features (:func:`~torchfmap.fmap.feature_refine`,
-        the matcher's default for a model), on ``n_refine`` random vertices per shape (least-squares
-        projection there): the targets of the self-refinement term, without gradient."""
+        """``(C_xy, C_yx)`` ``[B, k, k]`` refined with the features ``feat_x`` ``[B, n_x, d]``, ``feat_y``
+        ``[B, n_y, d]`` (:func:`~torchfmap.fmap.feature_refine`, the matcher's default for a model, at
+        weight ``refine_weight``), on ``n_refine`` random vertices per shape (least-squares
+        projection there): the targets of the refinement term, without gradient."""
         from ..fmap.refine import feature_refine
 
         k = C_xy.shape[-1]
@@ -200,8 +211,9 @@ class FMapNet(torch.nn.Module):
                 ev, f = s["evecs"][b, :, :k], feat[b].to(s["evecs"].dtype)
                 sides.append((ev, f) if idx is None else (ev[idx], f[idx]))
             (ex, fx), (ey, fy) = sides
-            out.append((feature_refine(C_xy[b].detach(), ex, ey, None, fx, fy)[0],
-                        feature_refine(C_yx[b].detach(), ey, ex, None, fy, fx)[0]))
+            w = self.config["refine_weight"]
+            out.append((feature_refine(C_xy[b].detach(), ex, ey, None, fx, fy, weight=w)[0],
+                        feature_refine(C_yx[b].detach(), ey, ex, None, fy, fx, weight=w)[0]))
         return torch.stack([c for c, _ in out]), torch.stack([c for _, c in out])
 
     def _partial_loss(self, fx: torch.Tensor, fy: torch.Tensor, x: Mapping, y: Mapping):

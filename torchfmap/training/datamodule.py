@@ -14,7 +14,9 @@ normalisation; the centre and scale used are kept per shape (``norm_center``, ``
 
 Items are pairs ``{"x": side, "y": side}`` where a side is a dict of tensors of one shape:
 ``feat`` (network input), ``verts``, ``mass``, ``evals``, ``evecs``, ``gradX``, ``gradY``
-(sparse CSR) and, for validation, ``faces`` and ``corr`` (ground-truth rows); plus ``name``.
+(sparse CSR) and, for validation, ``faces`` and ``corr`` (ground-truth rows); plus ``name``;
+with ``teacher``, a training side also holds ``teacher``: that model's features of the mesh the
+shape's vertices come from (the targets of the distillation term, ``model.refine_with: teacher``).
 Batches hold one pair (:func:`collate_pair`): dense per-vertex tensors get a leading batch
 dimension of 1, sparse operators are passed through untouched.
 """
@@ -317,6 +319,8 @@ class PairDataset(Dataset):
             "gradY": rec["gradY"],
             "partial": rec.get("partial", False),
         }
+        if "teacher" in rec:
+            side["teacher"] = rec["teacher"]
         if self.with_gt:
             side["faces"] = rec["faces"]
             corr = rec["corr"]
@@ -373,6 +377,11 @@ class PairDataModule(L.LightningDataModule):
             ``y["partial"] = True`` and train the partial loss. Validation then uses parts of the
             validation shapes (ground truth on the part's remaining vertices, ``-1`` elsewhere).
         full_pairs: with ``partial``, keep the full-to-full pairs in training too.
+        teacher: a model (``"pretrained"`` or a checkpoint) whose features of each training
+            shape's mesh (for a point cloud, the mesh its points are the vertices of; for a
+            variant ``decimate+pointcloud``, the decimated mesh) each training side carries as
+            ``teacher``: distillation from a model that reads another discretisation of the same
+            surface (``model.refine_with: teacher``). Not for parts.
         num_workers: processes computing the operators (``≤ 1``: in this process).
         seed: seed of the validation pair subset.
         progress: show the precomputation progress bar.
@@ -397,6 +406,7 @@ class PairDataModule(L.LightningDataModule):
         cloud_contacts: bool = False,
         partial: Sequence[str] = (),
         full_pairs: bool = True,
+        teacher: str | None = None,
         num_workers: int = 1,
         seed: int = 0,
         progress: bool = True,
@@ -426,6 +436,11 @@ class PairDataModule(L.LightningDataModule):
         for kind in self.partial:
             check_part_kind(kind)
         self.full_pairs = bool(full_pairs)
+        if teacher and self.partial:
+            raise ValueError("data.teacher gives whole shapes their teacher's features; "
+                             "it does not combine with partial")
+        self.teacher = teacher
+        self._teacher_net = None
         self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
         self.dtype = getattr(torch, dtype)
         self.store: dict[str, dict[str, Any]] = {}
@@ -488,6 +503,12 @@ class PairDataModule(L.LightningDataModule):
                 fulls[str(part_file(ds.files[n], kind, self._part_seed(n, j))[0])] = str(ds.files[n])
         _prepare_all(paths + list(fulls), self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None,
                      self.progress, fulls, self.cloud_neighbors, self.cloud_contacts)
+        if self.teacher:  # the teacher's meshes too, in the same pool, with the teacher's sizes
+            cfg = self._teacher().config
+            keys = train + [f"{n}~{kind}" for n in train for kind in self.discretizations]
+            meshes = list(dict.fromkeys(str(self._teacher_mesh(ds, key)) for key in keys))
+            _prepare_all(meshes, cfg["k_eig"], cfg["n_wks"] if "wks" in cfg["input"] else None, self.num_workers,
+                         None, self.progress, {}, cfg["cloud_neighbors"], cfg["cloud_contacts"])
 
     def _file(self, ds: ShapeDataset, name: str) -> Path:
         """The file a shape is read from: as given, or its ``shapes_as`` discretisation."""
@@ -521,8 +542,11 @@ class PairDataModule(L.LightningDataModule):
         for name in self.train_names:
             for kind in self.discretizations:
                 variants.append(f"{name}~{kind}")
-                variant = load_shape(discretization_file(ds.files[name], kind))
-                self.store[variants[-1]] = self._load(PreparedShape(variant, **self._cloud), None)
+                shape = PreparedShape(load_shape(discretization_file(ds.files[name], kind)), **self._cloud)
+                self.store[variants[-1]] = self._load(shape, None)
+                prepared[variants[-1]] = shape
+        if self.teacher:
+            self._add_teacher(ds, prepared, self.train_names + variants)
         self.train_names += variants
         if self.partial:
             val_parts = [p for p, n in self.parts.items() if n in set(self.val_names)]
@@ -554,6 +578,47 @@ class PairDataModule(L.LightningDataModule):
         if n_wks:
             rec["wks"] = shape.wks_input(n_wks, self.k_eig, full).to(self.dtype)
         return rec
+
+    def _teacher(self):
+        """The ``teacher`` model (:class:`~torchfmap.nn.FMapNet`, eval mode), loaded once."""
+        if self._teacher_net is None:
+            from ..checkpoints import checkpoint_path
+            from ..nn.fmapnet import FMapNet
+
+            self._teacher_net = FMapNet.from_checkpoint(checkpoint_path(self.teacher))
+        return self._teacher_net
+
+    def _teacher_mesh(self, ds: ShapeDataset, key: str) -> Path:
+        """The mesh whose vertices the training shape ``key`` has: its file, or for a variant
+        ``name~kind`` the same discretisation before its faces were dropped (the same remeshing,
+        so the same vertices: checked by :meth:`_add_teacher`)."""
+        name, _, kind = key.partition("~")
+        mesh_kind = kind.removesuffix("pointcloud").removesuffix("+")
+        return ds.files[name] if not mesh_kind else discretization_file(ds.files[name], mesh_kind)
+
+    def _add_teacher(self, ds: ShapeDataset, prepared: dict[str, PreparedShape], keys: Sequence[str]) -> None:
+        """``teacher`` ``[n, d]`` float32 for each training shape: the teacher model's features of
+        the mesh its vertices come from, read through the teacher's own inputs (a mesh model sees
+        the mesh's Laplacian where the student sees the cloud's). Unsupervised: no ground truth."""
+        from tqdm.auto import tqdm
+
+        from ..features import network_side
+
+        net = self._teacher()
+        cfg = net.config
+        for key in tqdm(keys, desc="teacher features", disable=not self.progress):
+            shape, file = prepared[key], self._teacher_mesh(ds, key)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                mesh = PreparedShape(load_shape(file), cloud_neighbors=cfg["cloud_neighbors"],
+                                     cloud_contacts=cfg["cloud_contacts"])
+                if mesh.n_original != shape.n_original or not np.allclose(mesh.original.verts, shape.original.verts):
+                    raise ValueError(f"data.teacher: {file} has other vertices than training shape {key!r} "
+                                     f"({mesh.n_original} against {shape.n_original}); the teacher's features "
+                                     "must be of the same points")
+                with torch.no_grad():
+                    feat = net.features(network_side(mesh, cfg["input"], cfg["n_wks"], cfg["k_eig"]))[0]
+            self.store[key]["teacher"] = feat[torch.as_tensor(mesh.to_core[shape.from_core])].float()
 
     def val_rows(self) -> np.ndarray | None:
         """The ground-truth rows evaluated (evenly spaced), or ``None`` for all."""

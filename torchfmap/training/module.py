@@ -15,6 +15,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from ..classical import FEATURE_REFINE_WEIGHT
 from ..eval import GeodesicDistances, evaluate_pairs
 from ..fmap.convert import adjoint_fmap_to_pointmap
 from ..nn.fmapnet import FMapNet
@@ -31,7 +32,8 @@ class FMapModule(FMapNet, L.LightningModule):
     Args:
         input, n_wks, k_eig, network, width, n_blocks, out_channels, dropout, n_layers, k, lam,
             mask, w_bij, w_orth, w_lap, w_couple, tau, n_soft, soft_chunk, up_axis, lap_mask,
-            w_partial_orth, shapes, cloud_neighbors, cloud_contacts, w_refine, n_refine: the model
+            w_partial_orth, shapes, cloud_neighbors, cloud_contacts, w_refine, n_refine, refine_with,
+            refine_weight: the model
             (see :class:`~torchfmap.nn.FMapNet`).
         lr, weight_decay: Adam; scheduler: ``"cosine"`` (to ``lr · lr_min_factor`` at the last
             step), ``"step"`` (× ``gamma`` every ``step_size`` steps) or ``"none"``.
@@ -72,6 +74,8 @@ class FMapModule(FMapNet, L.LightningModule):
         cloud_contacts: bool = False,
         w_refine: float = 0.0,
         n_refine: int = 1000,
+        refine_with: str = "own",
+        refine_weight: float = FEATURE_REFINE_WEIGHT,
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
@@ -80,7 +84,8 @@ class FMapModule(FMapNet, L.LightningModule):
                          w_bij=w_bij, w_orth=w_orth, w_lap=w_lap, w_couple=w_couple, tau=tau, n_soft=n_soft,
                          soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask,
                          w_partial_orth=w_partial_orth, shapes=shapes, cloud_neighbors=cloud_neighbors,
-                         cloud_contacts=cloud_contacts, w_refine=w_refine, n_refine=n_refine)
+                         cloud_contacts=cloud_contacts, w_refine=w_refine, n_refine=n_refine,
+                         refine_with=refine_with, refine_weight=refine_weight)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0
