@@ -319,6 +319,10 @@ def test_teacher_features_guide_the_refinement_term(tmp_cache, tmp_path):
     assert terms["refine"] > 0
     del batch["x"]["teacher"]
     assert "refine" not in net.compute_loss(batch)[1]  # a pair without the teacher's features skips the term
+    s = fit(smoke_config("data.shapes_as=pointcloud", "data.teacher=pretrained", "model.w_refine=1.0",
+                         "model.refine_with=teacher", "trainer.max_steps=4"), out=tmp_path / "run", quiet=True)
+    refine = [v for _, v in logged(s, "train/refine")]
+    assert len(refine) >= 1 and all(np.isfinite(refine)) and min(refine) > 0
     with pytest.raises(ValueError, match="unknown refine_with 'teachers'"):
         FMapModule(k_eig=24, k=8, refine_with="teachers")
     with pytest.raises(ValueError, match="does not combine with partial"):
