@@ -102,9 +102,10 @@ class FMapLoss(torch.nn.Module):
     Weights of zero skip a term; ``lap_mask``: the form of the Laplacian term
     (:func:`laplacian_commutativity_loss`); ``w_partial_orth``: the weight of
     :func:`partial_orthogonality_loss` in :meth:`partial`. Expected keyword inputs: ``C_xy``, ``C_yx``, ``evals_x``,
-    ``evals_y`` and, for coupling, ``C_soft_xy`` / ``C_soft_yx``; for the self-refinement term
-    (``w_refine``), ``C_ref_xy`` / ``C_ref_yx``: targets without gradient, the network's own maps
-    refined with its features (:meth:`torchfmap.nn.FMapNet.refined_fmaps`), read like the coupling.
+    ``evals_y`` and, for coupling, ``C_soft_xy`` / ``C_soft_yx``; for the refinement term
+    (``w_refine``), ``C_ref_xy`` / ``C_ref_yx``: targets without gradient, the network's maps
+    refined with its own features or a teacher's (:meth:`torchfmap.nn.FMapNet.refined_fmaps`),
+    read like the coupling.
     """
 
     def __init__(self, w_bij: float = 1.0, w_orth: float = 1.0, w_lap: float = 0.0, w_couple: float = 1.0,
