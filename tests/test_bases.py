@@ -47,7 +47,7 @@ def effective_area(b: tfm.SpectralBasis) -> torch.Tensor:
 
 
 def test_registry_names_and_unknown(shape):
-    assert set(BASES) == {"laplacian", "hamiltonian", "lmh", "cmh", "cmm"}
+    assert set(BASES) == {"laplacian", "hamiltonian", "lmh", "cmh", "cmm", "elastic"}
     lb = basis(shape, "laplacian", 10)
     assert torch.equal(lb.evecs, shape.basis(10).evecs)
     with pytest.raises(ValueError, match="unknown basis 'nope'"):

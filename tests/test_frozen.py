@@ -178,3 +178,30 @@ def test_a_checkpoint_without_hyper_parameters_gets_fmapnets_defaults():
     """The frozen model fills what a checkpoint leaves out with ``FMapNet``'s own defaults."""
     signature = inspect.signature(FMapNet.__init__).parameters
     assert CONFIG_DEFAULTS == {name: signature[name].default for name in CONFIG_DEFAULTS}
+
+
+def test_hybrid_model_frozen_equals_torch(tmp_path):
+    """A hybrid model (a second map in the elastic basis) reads the same point map frozen and on
+    torch, in the matcher as well; its point map uses both maps (it differs from the Laplacian map's)."""
+    net = _random_model(tmp_path / "h.ckpt", k_elastic=6)
+    frozen = FrozenModel.from_checkpoint(tmp_path / "h.ckpt")
+    assert frozen.config["k_elastic"] == 6
+    X, Y = tfm.PreparedShape(_blob(), cache=False), tfm.PreparedShape(_blob(0.2), cache=False)
+    cfg = net.config
+    sides = [network_side(s, cfg["input"], cfg["n_wks"], cfg["k_eig"], dtype=torch.float64, k_elastic=6) for s in (X, Y)]
+    arrays = [network_arrays(s, frozen.config, dtype=np.float64) for s in (X, Y)]
+    with torch.no_grad():
+        ft = [net.features(s) for s in sides]
+        C_t = net.fmaps(*ft, *sides, both=False)[0]
+        p_t = net.pointmap(*ft, *sides, C_t).numpy()
+    fa = [frozen.features(a) for a in arrays]
+    p_f = frozen.pointmap(*fa, *arrays, frozen.fmap(*fa, *arrays))
+    np.testing.assert_array_equal(p_f, p_t)
+    lb_only = tfm.fmap.adjoint_fmap_to_pointmap(C_t, sides[0]["evecs"][0, :, :12], sides[1]["evecs"][0, :, :12])
+    assert np.mean(lb_only.numpy() != p_t) > 0.01
+    a = tfm.match(Y, X, tmp_path / "h.ckpt", refine="none")
+    b = tfm.match(Y, X, tfm.load_model(tmp_path / "h.ckpt").float(), refine="none")
+    assert np.mean(a.p2p_s2t == b.p2p_s2t) > 0.98
+    clouds = [Shape(s.verts, None) for s in (_blob(), _blob(0.2))]  # no shell: the Laplacian map alone
+    for model in (tmp_path / "h.ckpt", tfm.load_model(tmp_path / "h.ckpt").float()):
+        assert tfm.match(*clouds, model, refine="none").p2p_s2t.shape == (642,)

@@ -413,3 +413,20 @@ def test_match_with_model_returns_valid_map(tmp_cache):
     if not (Path(__import__("torchfmap").__file__).parent / "pretrained" / "faust_r.ckpt").exists():
         with pytest.raises(FileNotFoundError, match="no pretrained model"):
             load_model("pretrained")
+
+
+def test_hybrid_training_logs_the_elastic_map_and_reloads(tmp_cache, tmp_path):
+    """``data.k_elastic`` gives every side its elastic basis (cached beside the Laplacian's), the
+    model follows it, the run logs the elastic map's terms and its checkpoint matches as a hybrid."""
+    s = fit(smoke_config("data.k_elastic=6", "trainer.max_steps=6"), out=tmp_path / "run", quiet=True)
+    assert sum("-elastic-" in p.name for p in tmp_cache.glob("*.npz")) == 6
+    orth = [v for _, v in logged(s, "train/elastic_orth")]
+    assert len(orth) >= 1 and all(np.isfinite(orth)) and np.isfinite(s["val_geo_err"])
+    from torchfmap import load_model
+
+    net = load_model(tmp_path / "run" / "last.ckpt")
+    assert net.config["k_elastic"] == 6
+    with pytest.raises(ValueError, match="model.k_elastic=8"):
+        fit(smoke_config("data.k_elastic=6", "model.k_elastic=8", "trainer.max_steps=1"), out=tmp_path / "r2", quiet=True)
+    with pytest.raises(ValueError, match="k_elastic"):
+        smoke_datamodule(k_elastic=6, shapes_as="pointcloud")

@@ -23,17 +23,20 @@ import numpy as np
 __all__ = ["PRETRAINED", "PRETRAINED_DIR", "UnreadableCheckpoint", "checkpoint_path", "read_checkpoint"]
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
-#: Shipped models. "pretrained" is the recommended one (WKS input); "faust_r_xyz" is the earlier
-#: xyz-input model, kept because it is not rotation invariant (what the orientation search is for);
-#: "pretrained_partial" is "pretrained" fine-tuned on parts (configs/faust_r_partial.yaml), for
-#: ``match(..., partial=True)``; "pretrained_pointcloud" is the WKS recipe trained from scratch on
-#: the face-less point clouds of the FAUST_r vertices (configs/faust_r_points.yaml), then on a
-#: 15- and a 10-neighbour point-cloud Laplacian (configs/faust_r_points_n15.yaml, then
-#: configs/faust_r_points_n10.yaml), then on those clouds and the vertices of the decimated meshes
-#: as clouds (configs/faust_r_points_dec.yaml), then distilled from "pretrained" reading the same
-#: shapes' meshes (configs/faust_r_points_teacher.yaml), for point clouds.
-PRETRAINED = {"pretrained": "faust_r.ckpt", "faust_r": "faust_r.ckpt", "faust_r_xyz": "faust_r_xyz.ckpt",
-              "pretrained_partial": "faust_r_partial.ckpt", "pretrained_pointcloud": "faust_r_pointcloud.ckpt"}
+#: Shipped models. "pretrained" is the recommended one: "faust_r_hybrid", the WKS model "faust_r"
+#: (configs/faust_r_wks.yaml, Laplacian maps only) fine-tuned with a second map in each mesh's
+#: elastic basis (configs/faust_r_hybrid.yaml); "faust_r_xyz" is the earlier xyz-input model, kept
+#: because it is not rotation invariant (what the orientation search is for); "pretrained_partial"
+#: is "faust_r" fine-tuned on parts (configs/faust_r_partial.yaml), for ``match(..., partial=True)``;
+#: "pretrained_pointcloud" is the WKS recipe trained from scratch on the face-less point clouds of
+#: the FAUST_r vertices (configs/faust_r_points.yaml), then on a 15- and a 10-neighbour point-cloud
+#: Laplacian (configs/faust_r_points_n15.yaml, then configs/faust_r_points_n10.yaml), then on those
+#: clouds and the vertices of the decimated meshes as clouds (configs/faust_r_points_dec.yaml), then
+#: distilled from "faust_r" reading the same shapes' meshes (configs/faust_r_points_teacher.yaml),
+#: for point clouds.
+PRETRAINED = {"pretrained": "faust_r_hybrid.ckpt", "faust_r_hybrid": "faust_r_hybrid.ckpt", "faust_r": "faust_r.ckpt",
+              "faust_r_xyz": "faust_r_xyz.ckpt", "pretrained_partial": "faust_r_partial.ckpt",
+              "pretrained_pointcloud": "faust_r_pointcloud.ckpt"}
 
 # torch's typed storages as they are named in the pickle, and their element types
 _STORAGES = {"DoubleStorage": np.float64, "FloatStorage": np.float32, "HalfStorage": np.float16,

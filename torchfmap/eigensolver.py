@@ -91,7 +91,7 @@ def eigsh_smallest(
     if n <= max(3 * k, 500):
         # Small problems: a dense generalized solve is exact and faster.
         evals, evecs = sla.eigh(W.toarray(), Msp.toarray(), subset_by_index=[0, k - 1])
-        return evals, _fix_signs(evecs)
+        return evals, fix_signs(evecs)
     if sigma is None:
         sigma = 1e-2 / float(Msp.diagonal().sum())
     if not diag_mass:
@@ -101,12 +101,12 @@ def eigsh_smallest(
             OPinv=spla.LinearOperator((n, n), matvec=solve, dtype=np.float64),
         )
         order = np.argsort(mu)  # eigsh in shift-invert mode returns the eigenvalues themselves
-        return mu[order], _fix_signs(evecs[:, order])
+        return mu[order], fix_signs(evecs[:, order])
     if _slicing_pays(workers, n, k):
         evals, evecs = _two_slices(W, M, k, tol, sigma)
     else:
         evals, evecs = _lowest(W, M, k, sigma, tol)
-    return evals, _fix_signs(evecs)
+    return evals, fix_signs(evecs)
 
 
 def _lowest(W: sp.spmatrix, M: np.ndarray, k: int, sigma: float, tol: float, lanczos: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -369,7 +369,8 @@ def _shifted_solver(A: sp.spmatrix) -> tuple[Callable[[np.ndarray], np.ndarray],
     return spla.splu(A).solve, None
 
 
-def _fix_signs(evecs: np.ndarray) -> np.ndarray:
+def fix_signs(evecs: np.ndarray) -> np.ndarray:
+    """Columns with their largest-magnitude entry positive (deterministic, permutation-equivariant)."""
     idx = np.argmax(np.abs(evecs), axis=0)
     signs = np.sign(evecs[idx, np.arange(evecs.shape[1])])
     signs[signs == 0] = 1.0

@@ -17,7 +17,7 @@ from .prepared import PreparedShape
 __all__ = ["INPUTS", "input_channels", "input_features", "network_side", "batch_side", "axis_index",
            "axis_rotation", "random_rotation", "rotate_input", "turn_input"]
 
-BATCHED = ("feat", "verts", "mass", "evals", "evecs", "teacher")  # dense per-shape tensors that get a batch dim of 1
+BATCHED = ("feat", "verts", "mass", "evals", "evecs", "teacher", "elastic_evals", "elastic_evecs")  # dense per-shape tensors that get a batch dim of 1
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -48,10 +48,12 @@ def batch_side(side: dict[str, Any]) -> dict[str, Any]:
 
 def network_side(shape: PreparedShape, input: str, n_wks: int, k_eig: int, *, dtype: torch.dtype = torch.float32,
                  device: torch.device | str | None = None, batched: bool = True,
-                 reference: PreparedShape | None = None) -> dict[str, Any]:
+                 reference: PreparedShape | None = None, k_elastic: int = 0) -> dict[str, Any]:
     """Everything a network reads for one prepared shape, as a dict of tensors (a "side"):
     ``feat`` ``[n, C]`` (input), ``verts`` ``[n, 3]``, ``mass`` ``[n]``, ``evals`` ``[k_eig]``,
     ``evecs`` ``[n, k_eig]``, ``gradX``/``gradY`` sparse ``[n, n]``, ``name``; batched (``[1, …]``) by default.
+    ``k_elastic > 0`` adds the elastic basis of a hybrid model, ``elastic_evals`` ``[k_elastic]``
+    and ``elastic_evecs`` ``[n, k_elastic]`` (:meth:`PreparedShape.elastic_arrays`).
 
     The WKS input is computed in float64 from the float64 basis, then cast; ``reference``: for a
     part, the full shape whose WKS energy grid it takes (:meth:`PreparedShape.wks_input`).
@@ -62,7 +64,18 @@ def network_side(shape: PreparedShape, input: str, n_wks: int, k_eig: int, *, dt
     w = shape.wks_input(n_wks, k_eig, reference).to(device) if "wks" in input else None
     side = {"name": shape.name, "feat": input_features(input, xyz, w), "verts": xyz, "mass": ops.mass,
             "evals": ops.evals, "evecs": ops.evecs, "gradX": ops.gradX, "gradY": ops.gradY}
+    if k_elastic:
+        side.update(elastic_side(shape, k_elastic, dtype=dtype, device=device))
     return batch_side(side) if batched else side
+
+
+def elastic_side(shape: PreparedShape, k_elastic: int, *, dtype: torch.dtype = torch.float32,
+                 device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+    """``{"elastic_evals": [k_elastic], "elastic_evecs": [n, k_elastic]}``: the elastic basis a
+    hybrid model's second block is solved in (unbatched)."""
+    evals, evecs = shape.elastic_arrays(int(k_elastic))
+    return {"elastic_evals": torch.as_tensor(evals, dtype=dtype, device=device),
+            "elastic_evecs": torch.as_tensor(evecs, dtype=dtype, device=device)}
 
 
 def axis_index(axis: int | str) -> int:

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .checkpoints import UnreadableCheckpoint, checkpoint_path, read_checkpoint
-from .classical import regularized_fmap
+from .classical import nearest, regularized_fmap
 from .defaults import INPUTS
 from .operators import CLOUD_NEIGHBORS
 
@@ -36,7 +36,7 @@ _MIN_TIME = 1e-8
 #: what older checkpoints leave out (a test holds the two to each other).
 CONFIG_DEFAULTS: dict[str, Any] = dict(input="xyz", n_wks=128, k_eig=128, k=50, lam=1e-3, mask="resolvent", tau=0.07,
                                        up_axis="z", shapes="mesh", cloud_neighbors=CLOUD_NEIGHBORS,
-                                       cloud_contacts=False)
+                                       cloud_contacts=False, k_elastic=0)
 
 
 @dataclass
@@ -144,6 +144,21 @@ class FrozenModel:
         return regularized_fmap(cx, cy, side_x["evals"][:k], side_y["evals"][:k], self.config["lam"],
                                 self.config["mask"])
 
+    def pointmap(self, feat_x: np.ndarray, feat_y: np.ndarray, side_x: dict[str, Any], side_y: dict[str, Any],
+                 C_xy: np.ndarray) -> np.ndarray:
+        """The network's point map ``p2p_yx`` ``[n_y]`` (as ``FMapNet.pointmap``): the adjoint
+        conversion of ``C_xy`` ``[k, k]``, beside the elastic map's for a hybrid model between
+        two meshes."""
+        k = C_xy.shape[0]
+        qy, qx = [side_y["evecs"][:, :k]], [side_x["evecs"][:, :k] @ C_xy.T]
+        if self.config["k_elastic"] and "elastic_evecs" in side_x and "elastic_evecs" in side_y:
+            ex, ey = ({"evecs": s["elastic_evecs"], "evals": s["elastic_evals"], "mass": s["mass"]}
+                      for s in (side_x, side_y))
+            E_xy = self.fmap(feat_x, feat_y, ex, ey, self.config["k_elastic"])
+            qy.append(ey["evecs"])
+            qx.append(ex["evecs"] @ E_xy.T)
+        return nearest(np.concatenate(qy, 1), np.concatenate(qx, 1))
+
 
 def load_frozen(name_or_path: Any) -> FrozenModel | None:
     """The :class:`FrozenModel` of a shipped model's name or a checkpoint path (as
@@ -166,7 +181,8 @@ def network_arrays(shape: Any, config: dict[str, Any], dtype: Any = np.float32) 
     """What a frozen network reads of one :class:`~torchfmap.PreparedShape`, in ``dtype``:
     ``feat`` ``[n, C]`` (its input), ``mass`` ``[n]``, ``evals`` ``[k_eig]``, ``evecs``
     ``[n, k_eig]``, ``grad`` sparse CSR ``[2n, n]``: the operators ``gradX`` then ``gradY`` of
-    :func:`torchfmap.features.network_side`, stacked."""
+    :func:`torchfmap.features.network_side`, stacked; for a hybrid model (``k_elastic``) on a
+    mesh, its ``elastic_evals`` ``[k_elastic]`` and ``elastic_evecs`` ``[n, k_elastic]``."""
     k_eig, kind = int(config["k_eig"]), config["input"]
     evals, evecs, mass = (a.astype(dtype) for a in shape.basis_arrays(k_eig))
     g = shape.gradient_arrays()
@@ -178,8 +194,12 @@ def network_arrays(shape: Any, config: dict[str, Any], dtype: Any = np.float32) 
     xyz = shape.verts.astype(dtype)
     wks = shape.wks_input_arrays(int(config["n_wks"]), k_eig).astype(dtype) if "wks" in kind else None
     feat = {"xyz": xyz, "wks": wks, "xyz+wks": None if wks is None else np.concatenate([xyz, wks], 1)}[kind]
-    return {"feat": np.ascontiguousarray(feat), "mass": mass, "evals": evals, "evecs": np.ascontiguousarray(evecs),
+    side = {"feat": np.ascontiguousarray(feat), "mass": mass, "evals": evals, "evecs": np.ascontiguousarray(evecs),
             "grad": grad}
+    if config.get("k_elastic") and shape.faces is not None:  # a point cloud has no shell
+        ev, E = shape.elastic_arrays(int(config["k_elastic"]))
+        side.update(elastic_evals=ev.astype(dtype), elastic_evecs=np.ascontiguousarray(E.astype(dtype)))
+    return side
 
 
 def _mlp(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:

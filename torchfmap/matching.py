@@ -517,13 +517,19 @@ def _frozen(X: PreparedShape, Y: PreparedShape, model: FrozenModel, o: dict[str,
     fx, fy = _frozen_features(model, X, x), _frozen_features(model, Y, y)
     tick("features")
     C = model.fmap(fx, fy, x, y, k)
+    hybrid = None
+    if "elastic_evecs" in x and "elastic_evecs" in y:
+        # A hybrid model's map is the point map read from its Laplacian and elastic maps together;
+        # what refines it starts from that point map's functional map in the Laplacian basis.
+        hybrid = model.pointmap(fx, fy, x, y, C)
+        C = cl.pointmap_to_fmap(hybrid, x["evecs"][:, :k], y["evecs"][:, :k], y["mass"])
     tick("fmap")
     if o["refine"] == "features":
         C, p2p = cl.feature_refine(C, x["evecs"][:, :k], y["evecs"][:, :k], y["mass"], fx, fy,
                                    samples=_feature_samples(X, Y, o["zoomout_samples"]))
         tick("refine")
     elif zoom is None:
-        p2p = cl.adjoint_pointmap(C, x["evecs"][:, :k], y["evecs"][:, :k])
+        p2p = hybrid if hybrid is not None else cl.adjoint_pointmap(C, x["evecs"][:, :k], y["evecs"][:, :k])
         tick("pointmap")
     else:
         X_z, Y_z = _refinement_shapes(X, Y)
@@ -594,7 +600,11 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
     def on_device(sets: tuple[np.ndarray, np.ndarray] | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         return None if sets is None else tuple(torch.as_tensor(i, device=device) for i in sets)
 
-    x, y = (network_side(s, cfg["input"], cfg["n_wks"], k_eig, dtype=dtype, device=device) for s in (X, Y))
+    hybrid = bool(cfg.get("k_elastic")) and X.faces is not None and Y.faces is not None  # clouds have no shell
+    if hybrid and (rotations > 1 or prealign):
+        raise ValueError("options rotations and prealign do not apply to a hybrid model (k_elastic > 0)")
+    x, y = (network_side(s, cfg["input"], cfg["n_wks"], k_eig, dtype=dtype, device=device,
+                         k_elastic=int(cfg["k_elastic"]) if hybrid else 0) for s in (X, Y))
     tick("operators")
     adapted = None
     if o["finetune_steps"] > 0:
@@ -621,6 +631,14 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
             turned = _prealigned_candidates(net, X, Y, x, y, fx, fy, k)
         candidates += turned
         names += [f"{'prealigned' if prealign else 'rotated'}{i + 1}" for i in range(len(turned))]
+        hybrid_maps = None
+        if hybrid:  # the point map of both maps, as in _frozen
+            from .fmap.convert import pointmap_to_fmap
+
+            owners = [net] + ([adapted.net] if len(candidates) > 1 else [])
+            hybrid_maps = [m.pointmap(f, g, x, y, c) for m, c, (f, g) in zip(owners, candidates, features)]
+            phi_x, phi_y = x["evecs"][0, :, :k], y["evecs"][0, :, :k]
+            candidates = [pointmap_to_fmap(p, phi_x, phi_y, y["mass"][0]) for p in hybrid_maps]
     tick("prealign" if prealign else "rotations" if rotations > 1 else "fmap")
     if zoom is not None:
         X_z, Y_z = _refinement_shapes(X, Y)
@@ -643,6 +661,8 @@ def _learned(X: PreparedShape, Y: PreparedShape, net: torch.nn.Module, o: dict[s
             samples = on_device(_feature_samples(X, Y, o["zoomout_samples"]))
             refined = [feature_refine(c, phi_x, phi_y, mass_y, f[0], g[0], samples=samples)
                        for c, (f, g) in zip(candidates, features)]
+        elif hybrid_maps is not None:
+            refined = list(zip(candidates, hybrid_maps))
         else:
             refined = [(c, adjoint_fmap_to_pointmap(c, phi_x, phi_y)) for c in candidates]
         p2ps = [p for _, p in refined]

@@ -229,15 +229,20 @@ class PreparedShape:
         return have[0][:k], have[1][:, :k], have[2]
 
     def in_cache(self, k: int, *, gradients: bool = False, wks: int | None = None,
-                 reference: "PreparedShape | None" = None) -> bool:
-        """Whether ``k`` eigenpairs (and the gradient operators, and the WKS input of ``wks``
-        energies on ``reference``'s grid, see :meth:`wks_input`) can be had without computing anything."""
+                 reference: "PreparedShape | None" = None, elastic: int = 0) -> bool:
+        """Whether ``k`` eigenpairs (and the gradient operators, the WKS input of ``wks``
+        energies on ``reference``'s grid, see :meth:`wks_input`, and ``elastic`` functions of the
+        elastic basis, see :meth:`elastic_arrays`) can be had without computing anything."""
         if self.cached_basis(k) is None:
             return False
         if not self.cache:
-            return not gradients and not wks
+            return not gradients and not wks and not elastic
         if gradients and not self.has_gradient_arrays():
             return False
+        if elastic:
+            stored = load_entry(self._elastic_entry(None), self.cache_dir)
+            if stored is None or stored["evals"].shape[0] < elastic:
+                return False
         d = cache_dir(self.cache_dir)
         return not wks or (d / f"{self._wks_entry(wks, k, reference)}.npz").exists()
 
@@ -273,6 +278,33 @@ class PreparedShape:
         to = dict(dtype=dtype or torch.float64, device=device)
         evals, evecs, lumped = self.basis_arrays(k, mass=mass, potential=potential)
         return SpectralBasis(torch.as_tensor(evals, **to), torch.as_tensor(evecs, **to), torch.as_tensor(lumped, **to))
+
+    def elastic_arrays(self, k: int, bending: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(evals [k], evecs [n, k])`` float64 of the elastic basis
+        (:func:`torchfmap.bases.elastic_basis`: normal parts of the shell's softest modes,
+        M-orthonormal), cached on disk; a cached larger basis gives its first ``k`` columns."""
+        from .shell import BENDING_WEIGHT, solve_elastic
+
+        self.check_k(k)
+        if self.faces is None:
+            raise ValueError(f"the elastic basis needs a mesh; {self.label} is a point cloud")
+        entry = self._elastic_entry(bending)
+        have = self._memo.get(entry)
+        if have is None and self.cache:
+            stored = load_entry(entry, self.cache_dir)
+            have = None if stored is None else (stored["evals"], stored["evecs"])
+        if have is None or have[0].shape[0] < k:
+            have = solve_elastic(self.verts, self.faces, self.operators()[1], k,
+                                 BENDING_WEIGHT if bending is None else float(bending), self.label)
+            if self.cache:
+                save_entry(entry, {"evals": have[0], "evecs": have[1]}, self.cache_dir)
+        self._memo[entry] = have
+        return have[0][:k], have[1][:, :k]
+
+    def _elastic_entry(self, bending: float | None) -> str:
+        from .shell import BENDING_WEIGHT
+
+        return f"{self.key}-elastic-b{BENDING_WEIGHT if bending is None else float(bending):.6g}"
 
     # ---------------------------------------------------------------------------- descriptors
     def descriptor_arrays(self, kind: str = "wks", n_descr: int = 100, step: int = 5, k: int = 100) -> np.ndarray:

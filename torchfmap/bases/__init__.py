@@ -13,6 +13,7 @@ through the columns in order). What ``evals`` are, per basis:
 ``lmh``                   Dirichlet energies ``ψᵀWψ`` (:func:`localized_manifold_harmonics`)
 ``cmh``                   eigenvalues, then the coordinates' Rayleigh quotients (:func:`coordinate_manifold_harmonics`)
 ``cmm``                   Dirichlet energies ``ψᵀWψ`` (:func:`compressed_manifold_modes`)
+``elastic``               the thin shell's vibration eigenvalues (:func:`elastic_basis`)
 ========================  =================================================================
 
     from torchfmap.bases import basis
@@ -27,6 +28,7 @@ from ..spectral import SpectralBasis
 from ._common import ShapeInput, as_prepared, check_k
 from .compressed import compressed_manifold_modes
 from .coordinate import coordinate_manifold_harmonics
+from .elastic import elastic_basis, shell_hessian
 from .hamiltonian import hamiltonian_basis, step_potential
 from .localized import localized_manifold_harmonics
 
@@ -35,9 +37,11 @@ __all__ = [
     "basis",
     "compressed_manifold_modes",
     "coordinate_manifold_harmonics",
+    "elastic_basis",
     "hamiltonian_basis",
     "laplacian_basis",
     "localized_manifold_harmonics",
+    "shell_hessian",
     "step_potential",
 ]
 
@@ -58,6 +62,7 @@ BASES: dict[str, Callable[..., SpectralBasis]] = {
     "lmh": localized_manifold_harmonics,
     "cmh": coordinate_manifold_harmonics,
     "cmm": compressed_manifold_modes,
+    "elastic": elastic_basis,
 }
 
 

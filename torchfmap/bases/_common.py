@@ -9,6 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from ..eigensolver import fix_signs  # noqa: F401  (the bases import it from here)
 from ..prepared import PreparedShape, prepare
 from ..shape import Shape
 from ..spectral import SpectralBasis
@@ -95,11 +96,3 @@ def to_basis(evals: np.ndarray, evecs: np.ndarray, mass: np.ndarray, dtype: torc
     to = {"dtype": dtype or torch.float64, "device": device}
     return SpectralBasis(torch.as_tensor(np.ascontiguousarray(evals), **to),
                          torch.as_tensor(np.ascontiguousarray(evecs), **to), torch.as_tensor(mass, **to))
-
-
-def fix_signs(evecs: np.ndarray) -> np.ndarray:
-    """Columns with their largest-magnitude entry positive (deterministic, permutation-equivariant)."""
-    idx = np.argmax(np.abs(evecs), axis=0)
-    s = np.sign(evecs[idx, np.arange(evecs.shape[1])])
-    s[s == 0] = 1.0
-    return evecs * s[None, :]

@@ -11,7 +11,7 @@ seed: 0
 out: runs/faust_r_partial
 threads: 1
 validate_before: true
-init: pretrained
+init: faust_r                         # the Laplacian-only WKS model (faust_r_wks.yaml)
 data:
   dataset: ../shared/data/FAUST_r
   train: {start: 0, stop: 80, format: "tr_reg_{:03d}"}

@@ -4,9 +4,11 @@
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 
-__all__ = ["knn", "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "pointmap_to_fmap"]
+__all__ = ["knn", "fmap_to_pointmap", "adjoint_fmap_to_pointmap", "adjoint_blocks_to_pointmap", "pointmap_to_fmap"]
 
 
 def knn(
@@ -105,6 +107,24 @@ def adjoint_fmap_to_pointmap(C_xy: torch.Tensor, evecs_x: torch.Tensor, evecs_y:
     _check(C_xy, evecs_x, evecs_y)
     ky, kx = C_xy.shape
     return knn(evecs_y[:, :ky], evecs_x[:, :kx] @ C_xy.T)[1]
+
+
+def adjoint_blocks_to_pointmap(blocks: Sequence[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """``p2p_yx`` ``[n_y]`` from a map given in several bases at once (a hybrid basis, Bastian et
+    al. 2024): rows of ``[Φ_y¹ | Φ_y² | …]`` matched to rows of ``[Φ_x¹ C¹ᵀ | Φ_x² C²ᵀ | …]``, the
+    adjoint conversion of :func:`adjoint_fmap_to_pointmap` on the concatenated embeddings.
+
+    Args:
+        blocks: ``(C_xy [k_y, k_x], evecs_x [n_x, ≥k_x], evecs_y [n_y, ≥k_y])`` per basis, each
+            M-orthonormal so that the blocks weigh alike.
+    """
+    if not blocks:
+        raise ValueError("adjoint_blocks_to_pointmap needs at least one (C, evecs_x, evecs_y) block")
+    for C, ex, ey in blocks:
+        _check(C, ex, ey)
+    qy = torch.cat([ey[:, :C.shape[0]] for C, _, ey in blocks], 1)
+    qx = torch.cat([ex[:, :C.shape[1]] @ C.T for C, ex, _ in blocks], 1)
+    return knn(qy, qx)[1]
 
 
 def pointmap_to_fmap(p2p_yx: torch.Tensor, evecs_x: torch.Tensor, evecs_y: torch.Tensor, mass_y: torch.Tensor | None = None) -> torch.Tensor:

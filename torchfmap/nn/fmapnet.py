@@ -44,6 +44,12 @@ def build_network(network: str, in_channels: int, out_channels: int, width: int,
     raise ValueError(f"unknown network {network!r} (expected 'diffusionnet' or 'mlp')")
 
 
+def elastic_view(side: Mapping[str, Any]) -> dict[str, Any]:
+    """A side's elastic basis in the keys a basis is read from (``evecs``, ``evals``, ``mass``), so
+    that the solves and soft maps of :class:`FMapNet` run in it unchanged."""
+    return {"evecs": side["elastic_evecs"], "evals": side["elastic_evals"], "mass": side["mass"]}
+
+
 def _full_precision(t: torch.Tensor):
     """Autocast off for the spectral heads. Mixed precision (``trainer.precision: bf16-mixed``)
     is meant for the network's matmuls; bf16 spectral coefficients (8 mantissa bits) would make the
@@ -87,6 +93,12 @@ class FMapNet(torch.nn.Module):
             ``data.teacher``: distillation; pairs without them skip the term).
         refine_weight: the features' weight in that refinement, relative to the spectral
             coordinates' (:func:`~torchfmap.fmap.feature_refine`).
+        k_elastic, w_elastic: a hybrid model (Bastian et al. 2024) when ``k_elastic > 0``: a second
+            map ``[k_elastic, k_elastic]`` of the same features in the elastic basis
+            (:func:`~torchfmap.bases.elastic_basis`, the sides' ``elastic_evecs``/``elastic_evals``),
+            trained by the same loss at weight ``w_elastic``, and the point map read from both
+            maps' embeddings (:meth:`pointmap`); pairs whose sides lack the elastic basis (point
+            clouds) use the Laplacian map alone (:meth:`hybrid`).
     """
 
     def __init__(self, input: str = "xyz", n_wks: int = 128, k_eig: int = 128, network: str = "diffusionnet",
@@ -96,7 +108,7 @@ class FMapNet(torch.nn.Module):
                  soft_chunk: int = 2048, up_axis: str = "z", lap_mask: str = "difference",
                  w_partial_orth: float = 1.0, shapes: str = "mesh", cloud_neighbors: int = CLOUD_NEIGHBORS,
                  cloud_contacts: bool = False, w_refine: float = 0.0, n_refine: int = 1000, refine_with: str = "own",
-                 refine_weight: float = FEATURE_REFINE_WEIGHT) -> None:
+                 refine_weight: float = FEATURE_REFINE_WEIGHT, k_elastic: int = 0, w_elastic: float = 1.0) -> None:
         super().__init__()
         if refine_with not in ("own", "teacher"):
             raise ValueError(f"unknown refine_with {refine_with!r} (expected 'own' or 'teacher')")
@@ -107,7 +119,8 @@ class FMapNet(torch.nn.Module):
         self.config = dict(input=input, n_wks=int(n_wks), k_eig=int(k_eig), k=int(k), lam=float(lam), mask=mask,
                            tau=float(tau), n_soft=n_soft, soft_chunk=int(soft_chunk), up_axis=up_axis, shapes=shapes,
                            cloud_neighbors=int(cloud_neighbors), cloud_contacts=bool(cloud_contacts),
-                           n_refine=int(n_refine), refine_with=refine_with, refine_weight=float(refine_weight))
+                           n_refine=int(n_refine), refine_with=refine_with, refine_weight=float(refine_weight),
+                           k_elastic=int(k_elastic), w_elastic=float(w_elastic))
         self.net = build_network(network, input_channels(input, n_wks), out_channels, width, n_blocks, dropout, n_layers)
         if lap_mask not in ("difference", "resolvent"):
             raise ValueError(f"unknown lap_mask {lap_mask!r} (expected 'difference' or 'resolvent')")
@@ -191,7 +204,40 @@ class FMapNet(torch.nn.Module):
         if self.loss_fn.weights["refine"] and guide[0] is not None and guide[1] is not None:
             refined = self.refined_fmaps(*guide, x, y, C_xy, C_yx)
         k = self.config["k"]
-        return self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft, *refined)
+        total, terms = self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft, *refined)
+        if self.hybrid(x, y):
+            ex, ey = elastic_view(x), elastic_view(y)
+            E_xy, E_yx = self.fmaps(fx, fy, ex, ey, k=self.config["k_elastic"])
+            soft = self.soft_fmaps(fx, fy, ex, ey, k=self.config["k_elastic"]) if self.loss_fn.weights["couple"] else soft
+            total_e, terms_e = self.loss_fn(E_xy, E_yx, ex["evals"], ey["evals"], *soft)
+            total = total + self.config["w_elastic"] * total_e
+            terms.update({f"elastic_{name}": v for name, v in terms_e.items()})
+        return total, terms
+
+    def hybrid(self, x: Mapping, y: Mapping) -> bool:
+        """Whether the pair is read as a hybrid model reads it: ``k_elastic > 0`` and both sides
+        carry the elastic basis (a point cloud, which has no shell, does not: there the model is its
+        Laplacian map alone, in the loss and in the point map)."""
+        return bool(self.config["k_elastic"]) and "elastic_evecs" in x and "elastic_evecs" in y
+
+    def pointmap(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping,
+                 C_xy: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's point map ``p2p_yx`` ``[n_y]`` (each vertex of Y to one of X) from features
+        ``[1, n, d]``: the adjoint conversion of ``C_xy`` (solved here unless given, ``[k, k]``), and
+        for a hybrid model of its elastic map beside it
+        (:func:`~torchfmap.fmap.convert.adjoint_blocks_to_pointmap`) where both sides carry the
+        elastic basis (:meth:`hybrid`)."""
+        from ..fmap.convert import adjoint_blocks_to_pointmap
+
+        if C_xy is None:
+            C_xy = self.fmaps(feat_x, feat_y, x, y, both=False)[0]
+        k = C_xy.shape[-1]
+        blocks = [(C_xy, x["evecs"][0, :, :k], y["evecs"][0, :, :k])]
+        if self.hybrid(x, y):
+            ex, ey = elastic_view(x), elastic_view(y)
+            E_xy = self.fmaps(feat_x, feat_y, ex, ey, k=self.config["k_elastic"], both=False)[0]
+            blocks.append((E_xy.to(C_xy.dtype), ex["evecs"][0].to(C_xy.dtype), ey["evecs"][0].to(C_xy.dtype)))
+        return adjoint_blocks_to_pointmap(blocks)
 
     @torch.no_grad()
     def refined_fmaps(self, feat_x: torch.Tensor, feat_y: torch.Tensor, x: Mapping, y: Mapping, C_xy: torch.Tensor,
@@ -221,6 +267,9 @@ class FMapNet(torch.nn.Module):
         the area ratio (the part is prepared at its full shape's scale), and the part → full soft map."""
         from ..fmap.partial import estimate_rank
 
+        if self.config["k_elastic"]:
+            raise ValueError("a hybrid model (k_elastic > 0) has no partial loss: the elastic basis of a part is "
+                             "not a restriction of its full shape's")
         if x.get("partial"):
             raise ValueError(f"partial pairs put the part second: {x.get('name')!r} is a part")
         k = self.config["k"]

@@ -39,7 +39,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..cache import cache_dir
 from ..data.datasets import ShapeDataset, faust_split, names_in_range
 from ..data.partial import check_part_kind, part_ground_truth, random_part
-from ..features import axis_index, batch_side, input_channels, input_features, random_rotation
+from ..features import axis_index, batch_side, elastic_side, input_channels, input_features, random_rotation
 from ..operators import CLOUD_NEIGHBORS
 from ..prepared import PreparedShape
 from ..shape import load_shape
@@ -50,14 +50,15 @@ __all__ = ["PairDataModule", "PairDataset", "collate_pair", "prepare_shape", "sy
 # --------------------------------------------------------------------------------- precomputation
 def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | None = None,
                   full: str | None = None, cloud_neighbors: int | None = None,
-                  cloud_contacts: bool = False) -> PreparedShape:
+                  cloud_contacts: bool = False, k_elastic: int = 0) -> PreparedShape:
     """Compute and cache everything training needs for the shape file ``path`` (idempotent):
     ``k_eig`` eigenpairs, the gradient operators and (if ``n_wks``) the WKS input, of the
     normalised shape (:class:`~torchfmap.prepared.PreparedShape`). ``full``: ``path`` is a part
     of this shape file, prepared at its scale and with its WKS energy grid
     (:meth:`~torchfmap.prepared.PreparedShape.wks_input`). ``cloud_neighbors``, ``cloud_contacts``:
     the point-cloud Laplacian's neighbours and whether its contacts are cut
-    (:class:`~torchfmap.prepared.PreparedShape`). Returns the prepared shape."""
+    (:class:`~torchfmap.prepared.PreparedShape`). ``k_elastic``: that many functions of the elastic
+    basis too (a hybrid model's). Returns the prepared shape."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         ref = None if full is None else PreparedShape(load_shape(full), cache_dir=directory,
@@ -68,6 +69,8 @@ def prepare_shape(path: str, k_eig: int, n_wks: int | None, directory: str | Non
         shape.gradient_arrays()
         if n_wks:
             shape.wks_input(n_wks, k_eig, ref)
+        if k_elastic:
+            shape.elastic_arrays(k_elastic)
     return shape
 
 
@@ -83,7 +86,7 @@ def _prepare_star(args: tuple) -> str:
 
 def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_workers: int, directory: str | None,
                  progress: bool = True, fulls: Mapping[str, str] | None = None,
-                 cloud_neighbors: int | None = None, cloud_contacts: bool = False) -> None:
+                 cloud_neighbors: int | None = None, cloud_contacts: bool = False, k_elastic: int = 0) -> None:
     """Prepare every shape not cached yet, in ``num_workers`` spawned processes (inline for ≤ 1);
     ``fulls``: part path → the file of its full shape (see :func:`prepare_shape`)."""
     from tqdm.auto import tqdm
@@ -99,14 +102,14 @@ def _prepare_all(paths: Sequence[str], k_eig: int, n_wks: int | None, num_worker
             ref = (PreparedShape(load_shape(fulls[p], validate=False), cache_dir=directory, **cloud)
                    if p in fulls else None)
             shape = PreparedShape(load_shape(p, validate=False), cache_dir=directory, scale=ref and ref.scale, **cloud)
-        return shape.in_cache(k_eig, gradients=True, wks=n_wks, reference=ref)
+        return shape.in_cache(k_eig, gradients=True, wks=n_wks, reference=ref, elastic=k_elastic)
 
     todo = [p for p in paths if not cached(p)]
     if not todo:
         return
     desc = f"precomputing operators (k_eig={k_eig}{', wks' if n_wks else ''})"
     bar = tqdm(total=len(todo), desc=desc, disable=not progress, dynamic_ncols=True)
-    jobs = [(p, k_eig, n_wks, directory, fulls.get(p), cloud_neighbors, cloud_contacts) for p in todo]
+    jobs = [(p, k_eig, n_wks, directory, fulls.get(p), cloud_neighbors, cloud_contacts, k_elastic) for p in todo]
     if num_workers <= 1 or len(todo) == 1:
         for job in jobs:
             _prepare_star(job)
@@ -319,8 +322,9 @@ class PairDataset(Dataset):
             "gradY": rec["gradY"],
             "partial": rec.get("partial", False),
         }
-        if "teacher" in rec:
-            side["teacher"] = rec["teacher"]
+        for key in ("teacher", "elastic_evals", "elastic_evecs"):
+            if key in rec:
+                side[key] = rec[key]
         if self.with_gt:
             side["faces"] = rec["faces"]
             corr = rec["corr"]
@@ -377,6 +381,9 @@ class PairDataModule(L.LightningDataModule):
             ``y["partial"] = True`` and train the partial loss. Validation then uses parts of the
             validation shapes (ground truth on the part's remaining vertices, ``-1`` elsewhere).
         full_pairs: with ``partial``, keep the full-to-full pairs in training too.
+        k_elastic: give every side that many functions of its elastic basis too
+            (``elastic_evecs``, ``elastic_evals``; :func:`~torchfmap.bases.elastic_basis`), for a
+            hybrid model (``model.k_elastic``, which defaults to this). Meshes only.
         teacher: a model (``"pretrained"`` or a checkpoint) whose features of each training
             shape's mesh (for a point cloud, the mesh its points are the vertices of; for a
             variant ``decimate+pointcloud``, the decimated mesh) each training side carries as
@@ -407,6 +414,7 @@ class PairDataModule(L.LightningDataModule):
         partial: Sequence[str] = (),
         full_pairs: bool = True,
         teacher: str | None = None,
+        k_elastic: int = 0,
         num_workers: int = 1,
         seed: int = 0,
         progress: bool = True,
@@ -441,6 +449,10 @@ class PairDataModule(L.LightningDataModule):
                              "it does not combine with partial")
         self.teacher = teacher
         self._teacher_net = None
+        self.k_elastic = int(k_elastic)
+        if self.k_elastic and (shapes_as or partial or any(_is_cloud(k) for k in self.discretizations)):
+            raise ValueError(f"data.k_elastic={self.k_elastic}: the elastic basis is a thin shell's, for whole meshes; "
+                             "it does not combine with point clouds (shapes_as, point-cloud discretizations) or partial")
         self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
         self.dtype = getattr(torch, dtype)
         self.store: dict[str, dict[str, Any]] = {}
@@ -502,7 +514,7 @@ class PairDataModule(L.LightningDataModule):
             for j, kind in enumerate(self.partial):
                 fulls[str(part_file(ds.files[n], kind, self._part_seed(n, j))[0])] = str(ds.files[n])
         _prepare_all(paths + list(fulls), self.k_eig, self.n_wks if self.uses_wks else None, self.num_workers, None,
-                     self.progress, fulls, self.cloud_neighbors, self.cloud_contacts)
+                     self.progress, fulls, self.cloud_neighbors, self.cloud_contacts, self.k_elastic)
         if self.teacher:  # the teacher's meshes too, in the same pool, with the teacher's sizes
             cfg = self._teacher().config
             keys = train + [f"{n}~{kind}" for n in train for kind in self.discretizations]
@@ -577,6 +589,8 @@ class PairDataModule(L.LightningDataModule):
         }
         if n_wks:
             rec["wks"] = shape.wks_input(n_wks, self.k_eig, full).to(self.dtype)
+        if self.k_elastic:
+            rec.update(elastic_side(shape, self.k_elastic, dtype=self.dtype))
         return rec
 
     def _teacher(self):

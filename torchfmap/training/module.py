@@ -17,7 +17,6 @@ import torch
 
 from ..classical import FEATURE_REFINE_WEIGHT
 from ..eval import GeodesicDistances, evaluate_pairs
-from ..fmap.convert import adjoint_fmap_to_pointmap
 from ..nn.fmapnet import FMapNet
 from ..operators import CLOUD_NEIGHBORS
 from ..shape import Shape
@@ -33,7 +32,7 @@ class FMapModule(FMapNet, L.LightningModule):
         input, n_wks, k_eig, network, width, n_blocks, out_channels, dropout, n_layers, k, lam,
             mask, w_bij, w_orth, w_lap, w_couple, tau, n_soft, soft_chunk, up_axis, lap_mask,
             w_partial_orth, shapes, cloud_neighbors, cloud_contacts, w_refine, n_refine, refine_with,
-            refine_weight: the model
+            refine_weight, k_elastic, w_elastic: the model
             (see :class:`~torchfmap.nn.FMapNet`).
         lr, weight_decay: Adam; scheduler: ``"cosine"`` (to ``lr · lr_min_factor`` at the last
             step), ``"step"`` (× ``gamma`` every ``step_size`` steps) or ``"none"``.
@@ -76,6 +75,8 @@ class FMapModule(FMapNet, L.LightningModule):
         n_refine: int = 1000,
         refine_with: str = "own",
         refine_weight: float = FEATURE_REFINE_WEIGHT,
+        k_elastic: int = 0,
+        w_elastic: float = 1.0,
     ) -> None:
         if scheduler not in ("cosine", "step", "none", None):
             raise ValueError(f"unknown scheduler {scheduler!r} (expected 'cosine', 'step' or 'none')")
@@ -85,7 +86,8 @@ class FMapModule(FMapNet, L.LightningModule):
                          soft_chunk=soft_chunk, up_axis=up_axis, lap_mask=lap_mask,
                          w_partial_orth=w_partial_orth, shapes=shapes, cloud_neighbors=cloud_neighbors,
                          cloud_contacts=cloud_contacts, w_refine=w_refine, n_refine=n_refine,
-                         refine_with=refine_with, refine_weight=refine_weight)
+                         refine_with=refine_with, refine_weight=refine_weight, k_elastic=k_elastic,
+                         w_elastic=w_elastic)
         self.save_hyperparameters()
         self._geodesics: dict[str, GeodesicDistances] = {}
         self.n_skipped = 0
@@ -124,17 +126,15 @@ class FMapModule(FMapNet, L.LightningModule):
             self._geodesics[name] = geo
         return geo
 
-    def pointmap(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """``p2p_yx`` ``[n_y]`` (each vertex of Y to a vertex of X) from the network's ``C_xy``."""
+    def batch_pointmap(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """``p2p_yx`` ``[n_y]`` (each vertex of Y to a vertex of X): the network's point map of a pair
+        (:meth:`~torchfmap.nn.FMapNet.pointmap`)."""
         x, y = batch["x"], batch["y"]
-        fx, fy = self.features(x), self.features(y)
-        C_xy = self.fmaps(fx, fy, x, y, both=False)[0]
-        k = C_xy.shape[-1]
-        return adjoint_fmap_to_pointmap(C_xy, x["evecs"][0, :, :k], y["evecs"][0, :, :k])
+        return FMapNet.pointmap(self, self.features(x), self.features(y), x, y)
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int):
         x, y = batch["x"], batch["y"]
-        p2p_yx = self.pointmap(batch).cpu().numpy()
+        p2p_yx = self.batch_pointmap(batch).cpu().numpy()
         geo = self._geodesics_of(x)
         cy, cx = y["corr"].cpu().numpy(), x["corr"].cpu().numpy()
         keep = cy >= 0  # a part's ground truth marks the rows whose vertex was removed with -1

@@ -118,6 +118,10 @@ def build(cfg: Mapping[str, Any], out: str | os.PathLike):
     model_cfg.setdefault("shapes", dm.shapes_as or "mesh")
     model_cfg.setdefault("cloud_neighbors", dm.cloud_neighbors)
     model_cfg.setdefault("cloud_contacts", dm.cloud_contacts)
+    model_cfg.setdefault("k_elastic", dm.k_elastic)
+    if int(model_cfg["k_elastic"]) > dm.k_elastic:
+        raise ValueError(f"model.k_elastic={model_cfg['k_elastic']} needs as many elastic functions per shape; "
+                         f"data.k_elastic is {dm.k_elastic}")
     module = FMapModule(**model_cfg)
 
     tcfg = {**_TRAINER_DEFAULTS, **cfg["trainer"]}
