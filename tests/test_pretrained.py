@@ -24,7 +24,7 @@ def test_pretrained_maps_a_test_pair(faust_dir: Path):
     res = match_with_model(sa, sb, model, k_final="auto", step=5)
     assert res.p2p_s2t.shape == (sa.n_verts,) and res.p2p_s2t.min() >= 0 and res.p2p_s2t.max() < sb.n_verts
     err = evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean()
-    assert err < 0.03  # measured 0.91 (×100) for this pair with the shipped WKS model (k = 128, ZoomOut to 200)
+    assert err < 0.03  # measured 1.06 (×100) for this pair with the shipped hybrid model (k = 128, ZoomOut to 200)
 
 
 def test_classical_check_rescues_a_failed_pair(faust_dir: Path):
@@ -57,7 +57,7 @@ def test_rotation_search_rescues_a_pose_the_network_misreads(faust_dir: Path):
 
 def test_pretrained_is_rotation_invariant(faust_dir: Path):
     """The recommended model reads WKS, so an arbitrary rigid motion of the input changes nothing
-    (measured: 1.51 as given and turned, ×100; the xyz model's error on this pose-8 pair ranges
+    (measured: 1.42 as given and turned, ×100; the xyz model's error on this pose-8 pair ranges
     from 1.6 to 54 with the input's rotation)."""
     from scipy.spatial.transform import Rotation
 
@@ -77,7 +77,8 @@ def test_pretrained_is_rotation_invariant(faust_dir: Path):
 def test_feature_refinement_improves_the_networks_map(faust_dir: Path):
     """refine="features" (the network's features beside the spectral coordinates) lowers the
     network's error on a test pair, from a fresh prepared pair, on the frozen and the torch
-    path alike (measured ×100: 1.76 alone, 1.60 refined, on both)."""
+    path alike (measured ×100 for the hybrid model: 1.55 alone, 1.49 refined, on both; the
+    Laplacian-only faust_r gave 1.76 and 1.60)."""
     a, b = "tr_reg_081", "tr_reg_098"
     sa, sb = (tfm.load_shape(faust_dir / "off" / f"{n}.off") for n in (a, b))
     ca, cb = (np.loadtxt(faust_dir / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in (a, b))
@@ -87,7 +88,7 @@ def test_feature_refinement_improves_the_networks_map(faust_dir: Path):
             res = match_with_model(sa, sb, model, refine=how)
             err[how, isinstance(model, str)] = evaluate_pairs({0: (sb, None)}, [(0, res.p2p_s2t, ca, cb)])[0].mean()
     for frozen in (True, False):
-        assert err["features", frozen] < err["none", frozen] - 0.001, err  # by 0.1 (×100) at least
+        assert err["features", frozen] < err["none", frozen] - 0.0003, err  # by 0.03 (×100) at least
     assert abs(err["features", True] - err["features", False]) < 5e-4, err
 
 
@@ -147,10 +148,11 @@ def _point_cloud_error(faust_dir: Path, model: str = "pretrained", pair: tuple[s
 def test_point_clouds_get_the_trilateration(faust_dir: Path):
     """082 -> 090 as face-less point clouds with the mesh-trained model: its map after ZoomOut
     competes with the same map trilaterated and zoomed out again, and the lower ``‖CᵀC − I‖`` is
-    kept. The two score within 1 % of each other here (0.263 and 0.265, measured), so which one wins
-    turns on the last digits of the point clouds' operators. The trilaterated one won (2.7) until
-    the clouds' Laplacians were built on centred points; now the other one does (10.2, against 13.7
-    for the network's map alone). The check is the competition, not the toss."""
+    kept. The two score within 3 % of each other here, so which one wins turns on the last digits of
+    the point clouds' operators and on the model. With the hybrid model (its Laplacian map alone
+    between clouds) the trilaterated one wins (scores 0.260 and 0.266, 2.61 against 10.58 for the
+    network's map alone, measured); with the earlier Laplacian-only model the other one did (10.2,
+    against 13.7). The check is the competition, not the toss."""
     err, res = _point_cloud_error(faust_dir)
     assert "geodesic" in res.timings and set(res.scores) == {"model", "model+geodesic"}
     alone, _ = _point_cloud_error(faust_dir, refine="none")
@@ -159,9 +161,9 @@ def test_point_clouds_get_the_trilateration(faust_dir: Path):
 
 def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path):
     """082 -> 090 as face-less point clouds: 30 steps of test-time adaptation, stopped and chosen
-    without ground truth. Without adaptation the kept map measures 10.2 (exact; see the test
-    above); the adapted map, which goes through trilateration before it competes, 2.23 (both
-    measured). When only the network map was trilaterated, the adapted one, kept untouched, could
+    without ground truth. Without adaptation the kept map measures 2.61 (exact; see the test
+    above); the adapted map, which goes through trilateration before it competes, 2.32 (both
+    measured with the hybrid model; 10.2 and 2.23 with the earlier Laplacian-only one). When only the network map was trilaterated, the adapted one, kept untouched, could
     land at 17.7 (a fresh cache): adaptation must not undo the repair."""
     e_plain, _ = _point_cloud_error(faust_dir)
     e_adapted, adapted = _point_cloud_error(faust_dir, finetune_steps=30)

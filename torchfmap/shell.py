@@ -135,7 +135,7 @@ def solve_elastic(verts: np.ndarray, faces: np.ndarray, mass: np.ndarray, k: int
     n = verts.shape[0]
     for extra in (max(8, k // 4), max(32, k)):
         want = min(k + RIGID_MODES + extra, 3 * n - 1)
-        evals, modes = eigsh_smallest(H, np.repeat(mass, 3), want, workers=1)
+        evals, modes = eigsh_smallest(H, np.repeat(mass, 3), want)
         normal_parts = np.einsum("nc,ncj->nj", normals, modes[:, RIGID_MODES:].reshape(n, 3, -1))
         Q, kept = _ordered_orthonormal(normal_parts, mass, k)
         if Q is not None:

@@ -2,8 +2,9 @@
 :class:`~torchfmap.nn.FMapNet` (network, functional-map head, loss) with the optimiser, the
 training and validation steps.
 
-Validation: the point map of ``C_xy`` (:func:`~torchfmap.fmap.convert.adjoint_fmap_to_pointmap`,
-``p2p_yx``: each vertex of Y to a vertex of X) and its mean geodesic error on X
+Validation: the network's point map (:meth:`~torchfmap.nn.FMapNet.pointmap`: the adjoint conversion
+of ``C_xy``, beside the elastic map's for a hybrid model; ``p2p_yx``: each vertex of Y to a vertex
+of X) and its mean geodesic error on X
 (:func:`~torchfmap.eval.evaluate_pairs`, heat-method distances for speed), logged ×100 as ``val/geo_err``.
 """
 from __future__ import annotations
