@@ -108,7 +108,8 @@ def test_blocks_conversion():
     ex, ey = torch.randn(n, 6, generator=g, dtype=torch.float64), torch.randn(n, 4, generator=g, dtype=torch.float64)
     C = torch.randn(6, 6, generator=g, dtype=torch.float64)
     assert torch.equal(adjoint_blocks_to_pointmap([(C, ex, ex)]), adjoint_fmap_to_pointmap(C, ex, ex))
-    eye = adjoint_blocks_to_pointmap([(torch.eye(6, dtype=torch.float64), ex, ex), (torch.eye(4, dtype=torch.float64), ey, ey)])
+    eye = torch.eye(6, dtype=torch.float64), torch.eye(4, dtype=torch.float64)
+    eye = adjoint_blocks_to_pointmap([(eye[0], ex, ex), (eye[1], ey, ey)])
     assert torch.equal(eye, torch.arange(n))
     with pytest.raises(ValueError):
         adjoint_blocks_to_pointmap([])
