@@ -48,7 +48,7 @@ def _membrane_blocks(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     J = np.stack([np.concatenate([-2 * e1, 2 * e1, z], 1),
                   np.concatenate([-(e1 + e2), e2, e1], 1),
                   np.concatenate([-2 * e2, z, 2 * e2], 1)], 1)
-    return np.einsum("fia,fij,fjb->fab", J, K, J), area
+    return np.einsum("fia,fij,fjb->fab", J, K, J)
 
 
 def _interior_edges(F: np.ndarray) -> np.ndarray:
@@ -66,7 +66,7 @@ def _interior_edges(F: np.ndarray) -> np.ndarray:
     return np.stack([he[a, 0], he[a, 1], he[a, 2], he[b, 2]], 1)
 
 
-def _bending_blocks(V: np.ndarray, edges: np.ndarray, tri_area: np.ndarray | None = None) -> np.ndarray:
+def _bending_blocks(V: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """``[e, 12, 12]`` Gauss–Newton Hessians ``‖e‖²/(A₁+A₂) ∇θ ∇θᵀ`` of the dihedral angles of
     ``edges`` ``(i, j, k, l)`` (dofs in the order i, j, k, l)."""
     x3, x4, x1, x2 = (V[edges[:, c]] for c in range(4))
@@ -109,8 +109,7 @@ def shell_hessian(verts: np.ndarray, faces: np.ndarray, bending: float = BENDING
     V = np.asarray(verts, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
     n = V.shape[0]
-    membrane, _ = _membrane_blocks(V, F)
-    H = _assemble(membrane, F, n)
+    H = _assemble(_membrane_blocks(V, F), F, n)
     if bending > 0:
         edges = _interior_edges(F)
         H = H + bending * _assemble(_bending_blocks(V, edges), edges, n)
