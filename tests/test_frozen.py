@@ -188,7 +188,8 @@ def test_hybrid_model_frozen_equals_torch(tmp_path):
     assert frozen.config["k_elastic"] == 6
     X, Y = tfm.PreparedShape(_blob(), cache=False), tfm.PreparedShape(_blob(0.2), cache=False)
     cfg = net.config
-    sides = [network_side(s, cfg["input"], cfg["n_wks"], cfg["k_eig"], dtype=torch.float64, k_elastic=6) for s in (X, Y)]
+    sides = [network_side(s, cfg["input"], cfg["n_wks"], cfg["k_eig"], dtype=torch.float64, k_elastic=6)
+             for s in (X, Y)]
     arrays = [network_arrays(s, frozen.config, dtype=np.float64) for s in (X, Y)]
     with torch.no_grad():
         ft = [net.features(s) for s in sides]

@@ -163,8 +163,9 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
     """082 -> 090 as face-less point clouds: 30 steps of test-time adaptation, stopped and chosen
     without ground truth. Without adaptation the kept map measures 2.61 (exact; see the test
     above); the adapted map, which goes through trilateration before it competes, 2.32 (both
-    measured with the hybrid model; 10.2 and 2.23 with the earlier Laplacian-only one). When only the network map was trilaterated, the adapted one, kept untouched, could
-    land at 17.7 (a fresh cache): adaptation must not undo the repair."""
+    measured with the hybrid model; 10.2 and 2.23 with the earlier Laplacian-only one). When only
+    the network map was trilaterated, the adapted one, kept untouched, could land at 17.7 (a fresh
+    cache): adaptation must not undo the repair."""
     e_plain, _ = _point_cloud_error(faust_dir)
     e_adapted, adapted = _point_cloud_error(faust_dir, finetune_steps=30)
     if "adapted" in adapted.scores:  # adaptation gave a candidate: the kept one has the lowest score

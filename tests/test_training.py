@@ -427,6 +427,7 @@ def test_hybrid_training_logs_the_elastic_map_and_reloads(tmp_cache, tmp_path):
     net = load_model(tmp_path / "run" / "last.ckpt")
     assert net.config["k_elastic"] == 6
     with pytest.raises(ValueError, match="model.k_elastic=8"):
-        fit(smoke_config("data.k_elastic=6", "model.k_elastic=8", "trainer.max_steps=1"), out=tmp_path / "r2", quiet=True)
+        fit(smoke_config("data.k_elastic=6", "model.k_elastic=8", "trainer.max_steps=1"), out=tmp_path / "r2",
+            quiet=True)
     with pytest.raises(ValueError, match="k_elastic"):
         smoke_datamodule(k_elastic=6, shapes_as="pointcloud")

@@ -17,7 +17,8 @@ from .prepared import PreparedShape
 __all__ = ["INPUTS", "input_channels", "input_features", "network_side", "batch_side", "axis_index",
            "axis_rotation", "random_rotation", "rotate_input", "turn_input"]
 
-BATCHED = ("feat", "verts", "mass", "evals", "evecs", "teacher", "elastic_evals", "elastic_evecs")  # dense per-shape tensors that get a batch dim of 1
+#: Dense per-shape tensors that get a batch dim of 1.
+BATCHED = ("feat", "verts", "mass", "evals", "evecs", "teacher", "elastic_evals", "elastic_evecs")
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 

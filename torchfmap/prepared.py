@@ -288,14 +288,14 @@ class PreparedShape:
         self.check_k(k)
         if self.faces is None:
             raise ValueError(f"the elastic basis needs a mesh; {self.label} is a point cloud")
+        bending = BENDING_WEIGHT if bending is None else float(bending)
         entry = self._elastic_entry(bending)
         have = self._memo.get(entry)
         if have is None and self.cache:
             stored = load_entry(entry, self.cache_dir)
             have = None if stored is None else (stored["evals"], stored["evecs"])
         if have is None or have[0].shape[0] < k:
-            have = solve_elastic(self.verts, self.faces, self.operators()[1], k,
-                                 BENDING_WEIGHT if bending is None else float(bending), self.label)
+            have = solve_elastic(self.verts, self.faces, self.operators()[1], k, bending, self.label)
             if self.cache:
                 save_entry(entry, {"evals": have[0], "evecs": have[1]}, self.cache_dir)
         self._memo[entry] = have

@@ -207,8 +207,9 @@ class FMapNet(torch.nn.Module):
         total, terms = self.loss_fn(C_xy, C_yx, x["evals"][..., :k], y["evals"][..., :k], *soft, *refined)
         if self.hybrid(x, y):
             ex, ey = elastic_view(x), elastic_view(y)
-            E_xy, E_yx = self.fmaps(fx, fy, ex, ey, k=self.config["k_elastic"])
-            soft = self.soft_fmaps(fx, fy, ex, ey, k=self.config["k_elastic"]) if self.loss_fn.weights["couple"] else soft
+            ke = self.config["k_elastic"]
+            E_xy, E_yx = self.fmaps(fx, fy, ex, ey, k=ke)
+            soft = self.soft_fmaps(fx, fy, ex, ey, k=ke) if self.loss_fn.weights["couple"] else soft
             total_e, terms_e = self.loss_fn(E_xy, E_yx, ex["evals"], ey["evals"], *soft)
             total = total + self.config["w_elastic"] * total_e
             terms.update({f"elastic_{name}": v for name, v in terms_e.items()})

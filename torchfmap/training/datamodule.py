@@ -451,8 +451,9 @@ class PairDataModule(L.LightningDataModule):
         self._teacher_net = None
         self.k_elastic = int(k_elastic)
         if self.k_elastic and (shapes_as or partial or any(_is_cloud(k) for k in self.discretizations)):
-            raise ValueError(f"data.k_elastic={self.k_elastic}: the elastic basis is a thin shell's, for whole meshes; "
-                             "it does not combine with point clouds (shapes_as, point-cloud discretizations) or partial")
+            raise ValueError(f"data.k_elastic={self.k_elastic}: the elastic basis is a thin shell's, for whole "
+                             "meshes; it does not combine with point clouds (shapes_as, point-cloud "
+                             "discretizations) or partial")
         self.num_workers, self.seed, self.progress = int(num_workers), int(seed), progress
         self.dtype = getattr(torch, dtype)
         self.store: dict[str, dict[str, Any]] = {}

@@ -131,7 +131,7 @@ class FMapModule(FMapNet, L.LightningModule):
         """``p2p_yx`` ``[n_y]`` (each vertex of Y to a vertex of X): the network's point map of a pair
         (:meth:`~torchfmap.nn.FMapNet.pointmap`)."""
         x, y = batch["x"], batch["y"]
-        return FMapNet.pointmap(self, self.features(x), self.features(y), x, y)
+        return self.pointmap(self.features(x), self.features(y), x, y)
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int):
         x, y = batch["x"], batch["y"]
