@@ -9,7 +9,7 @@ import trimesh
 
 import torchfmap as tfm
 from torchfmap.bases import basis, elastic_basis, shell_hessian
-from torchfmap.shell import _bending_blocks
+from torchfmap.shell import _bending_blocks, rigid_motions
 from torchfmap.fmap.convert import adjoint_blocks_to_pointmap, adjoint_fmap_to_pointmap
 
 
@@ -17,12 +17,6 @@ from torchfmap.fmap.convert import adjoint_blocks_to_pointmap, adjoint_fmap_to_p
 def sphere() -> tfm.PreparedShape:
     m = trimesh.creation.icosphere(3)  # 642 vertices
     return tfm.prepare(tfm.Shape(np.asarray(m.vertices), np.asarray(m.faces), name="sphere"), cache=False)
-
-
-def rigid_motions(V: np.ndarray) -> list[np.ndarray]:
-    """The six infinitesimal rigid motions as ``[3n]`` vertex-major displacement fields."""
-    n = V.shape[0]
-    return [np.tile(np.eye(3)[c], n) for c in range(3)] + [np.cross(np.eye(3)[c], V).ravel() for c in range(3)]
 
 
 def dihedral(X: np.ndarray) -> float:
@@ -53,7 +47,7 @@ def test_shell_hessian_kernel_is_the_rigid_motions(sphere):
     V, F = sphere.verts, sphere.faces
     H = shell_hessian(V, F, bending=1e-2)
     assert abs(H - H.T).max() < 1e-12
-    for r in rigid_motions(V):
+    for r in rigid_motions(V).T:
         assert np.linalg.norm(H @ r) < 1e-10 * np.linalg.norm(r) * abs(H).max()
     # A closed convex surface is infinitesimally rigid: nothing else is free, even without bending.
     for bend in (1e-2, 0.0):
@@ -74,6 +68,57 @@ def test_sphere_modes_are_spherical_harmonics(sphere):
     assert np.ptp(ev[:5]) < 1e-3 * ev[0] and ev[5] > 1.2 * ev[4]
     G = E.evecs.T @ (E.mass[:, None] * E.evecs)
     assert float((G - torch.eye(12, dtype=G.dtype)).abs().max()) < 1e-10
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_known_kernel_is_left_out_of_the_iteration(make_bumpy_sphere, monkeypatch, workers):
+    """Given the rigid motions, the sparse solve gives the dense solve's pairs without the ARPACK
+    rerun that six zero eigenvalues would cause; the kernel's pairs come first."""
+    import scipy.linalg as sla
+
+    import torchfmap.eigensolver as es
+
+    s = tfm.prepare(make_bumpy_sphere(3), cache=False)  # 642 vertices: 1926 unknowns, the sparse path
+    H, M = shell_hessian(s.verts, s.faces), np.repeat(s.operators()[1], 3)
+    ref_evals, ref = sla.eigh(H.toarray(), np.diag(M), subset_by_index=[0, 39])
+    arpack, real_eigsh = [], spla.eigsh
+    monkeypatch.setattr(es.spla, "eigsh", lambda *a, **kw: arpack.append(1) or real_eigsh(*a, **kw))
+    es.eigsh_smallest(H, M, 40, workers=1)
+    assert arpack  # what the kernel saves: the repeated zeros send a plain solve to ARPACK
+    arpack.clear()
+    evals, evecs = es.eigsh_smallest(H, M, 40, workers=workers, kernel=rigid_motions(s.verts))
+    assert not arpack
+    scale = ref_evals[-1]
+    assert np.abs(evals[:6]).max() < 1e-10 * scale
+    np.testing.assert_allclose(evals[6:], ref_evals[6:], rtol=1e-9)
+    G = evecs.T @ (M[:, None] * ref)
+    assert np.abs(G[:6, :6].T @ G[:6, :6] - np.eye(6)).max() < 1e-8  # the same kernel
+    np.testing.assert_allclose(np.abs(np.diag(G)[6:]), 1.0, atol=1e-8)  # the same modes, one by one
+    assert np.abs(evecs.T @ (M[:, None] * evecs) - np.eye(40)).max() < 1e-10
+    with pytest.raises(ValueError, match="kernel must be"):
+        es.eigsh_smallest(H, M, 40, kernel=rigid_motions(s.verts)[:10])
+    with pytest.raises(ValueError, match="linearly dependent"):
+        es.eigsh_smallest(H, M, 40, kernel=np.repeat(rigid_motions(s.verts)[:, :1], 2, axis=1))
+
+
+def test_elastic_basis_is_solved_in_the_background(tmp_cache, make_bumpy_sphere):
+    from torchfmap import prepared
+    from torchfmap.parallel import can_fork
+    from torchfmap.shell import solve_elastic
+
+    if not can_fork():
+        pytest.skip("no forked children here (one CPU, or one BLAS thread asked for)")
+    shapes = [tfm.prepare(make_bumpy_sphere(2, seed=i)) for i in range(2)]
+    shapes[1].basis_arrays(20)  # a shape that has its Laplacian basis and lacks only the elastic one
+    with prepared.bases_in_background(shapes, 20, elastic=12):
+        assert all(s.cached_elastic(12) is None for s in shapes)  # nothing solved here, in the block
+    for s in shapes:
+        got = s.cached_elastic(12)
+        assert got is not None and s.cached_basis(20) is not None
+        want = solve_elastic(s.verts, s.faces, s.operators()[1], 12)
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-9)
+        np.testing.assert_allclose(got[1], want[1], atol=1e-7)
+    assert all(tfm.prepare(make_bumpy_sphere(2, seed=i)).in_cache(20, elastic=12) for i in range(2))  # on disk too
 
 
 def test_elastic_basis_is_cached_and_grows_by_prefix(tmp_path):

@@ -371,7 +371,7 @@ def test_failing_lower_slice_stops_the_child(make_bumpy_sphere, monkeypatch):
     s = make_bumpy_sphere()
     W, M = laplacian_and_mass(s)
 
-    def lower_fails(*a):
+    def lower_fails(*a, **kw):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(es, "_lowest", lower_fails)

@@ -510,7 +510,8 @@ def _zoomout_samples(args: argparse.Namespace) -> int | None:
 
 def _matcher(args: argparse.Namespace, shapes: Sequence, frozen: Any = None) -> Any:
     """``torchfmap.match`` with this command's options, imported while the bases (and ZoomOut's
-    samples, a model's gradient operators) of ``shapes`` are computed in forked processes. The
+    samples, a model's gradient operators, a hybrid model's elastic bases) of ``shapes`` are
+    computed in forked processes. The
     classical path never imports torch, nor a model frozen into numpy (:mod:`torchfmap.frozen`;
     ``frozen``: the one the caller read by :func:`_read_frozen`, else it is read here); a model
     whose options need torch imports it there (torch takes about as long to load as two bases to
@@ -519,7 +520,9 @@ def _matcher(args: argparse.Namespace, shapes: Sequence, frozen: Any = None) -> 
 
     k = _basis_size(args)
     kwargs = _match_kwargs(args)
-    with bases_in_background(shapes, k, _zoomout_samples(args), gradients=args.model is not None):
+    # a hybrid model's elastic bases (partial matching does not read them)
+    elastic = 0 if frozen is None or kwargs.get("partial") else int(frozen.config.get("k_elastic") or 0)
+    with bases_in_background(shapes, k, _zoomout_samples(args), gradients=args.model is not None, elastic=elastic):
         from .matching import match, model_needs_torch
 
         model = None
@@ -851,7 +854,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         def mapper(source, target, sname, tname):
             nonlocal run
             if run is None:
-                run = _matcher(args, (source, target))
+                run = _matcher(args, (source, target), _read_frozen(args.model))
             return run(source, target).p2p_s2t
     print(f"{len(pair_list)} pairs of {len({n for pr in pair_list for n in pr})} shapes from {root}"
           + ("" if has_corr else " (no corres/: identity ground truth)")

@@ -12,7 +12,9 @@ only once at the end. ARPACK's implicit restarts, which spend most of its time r
 and rotating a basis of ``2k + 20`` vectors, needed about 280 solves for ``k = 100`` where this
 needs about 250, and twice the time per step. Single-vector Lanczos can miss copies of exactly
 repeated eigenvalues (symmetric meshes: an icosphere, a surface of revolution), so a result that
-shows repeated eigenvalues is redone with ARPACK on the same factorisation. Block Lanczos (block
+shows repeated eigenvalues is redone with ARPACK on the same factorisation. A null space known in
+advance (an elastic energy's six rigid motions, exactly repeated zeros) is projected out of the
+iteration instead (``kernel``), which halves the elastic basis's solve. Block Lanczos (block
 2–8) needed 10–50 % more solves, and OpenBLAS's tall-skinny products did not make up for it.
 
 The orthogonalisation is memory-bound and grows with the square of the basis size, so with two free
@@ -61,6 +63,7 @@ def eigsh_smallest(
     tol: float = 1e-12,
     sigma: float | None = None,
     workers: int | None = None,
+    kernel: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` with ``W`` symmetric PSD and ``M`` SPD.
 
@@ -78,6 +81,11 @@ def eigsh_smallest(
             ``n ≥ 2000`` and ``k ≥ 60``, or ``k ≥ 40`` from ``n = 4000``). The result is the same
             to rounding either way; if the slices cannot be joined with every eigenvalue accounted
             for, the single-slice solve runs instead.
+        kernel: ``[n, r]`` vectors known to span the null space of ``W`` (an elastic energy's rigid
+            motions), lumped mass only. They come back as the first ``r`` pairs, M-orthonormalised,
+            and the iteration runs on their M-orthogonal complement: an exactly repeated zero
+            eigenvalue would otherwise send the solve to ARPACK (see :func:`_has_repeated`). With a
+            kernel, ``workers=None`` means one slice.
 
     Returns:
         ``evals`` ``[k]`` ascending (units: 1/area) and ``evecs`` ``[n, k]``, M-orthonormal,
@@ -102,35 +110,75 @@ def eigsh_smallest(
         )
         order = np.argsort(mu)  # eigsh in shift-invert mode returns the eigenvalues themselves
         return mu[order], fix_signs(evecs[:, order])
-    if _slicing_pays(workers, n, k):
-        evals, evecs = _two_slices(W, M, k, tol, sigma)
+    U = None if kernel is None else _scaled_kernel(kernel, M, k)
+    # The slices' shift is placed by the Laplacian's Weyl law, far too high in an elastic spectrum
+    # (on a FAUST shape 143 eigenvalues lie below the shift placed for 86 pairs): one slice unless asked.
+    if _slicing_pays(workers if U is None else (workers or 1), n, k):
+        evals, evecs = _two_slices(W, M, k, tol, sigma, U)
     else:
-        evals, evecs = _lowest(W, M, k, sigma, tol)
+        evals, evecs = _lowest(W, M, k, sigma, tol, kernel=U)
     return evals, fix_signs(evecs)
 
 
-def _lowest(W: sp.spmatrix, M: np.ndarray, k: int, sigma: float, tol: float, lanczos: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def _scaled_kernel(kernel: np.ndarray, M: np.ndarray, k: int) -> np.ndarray:
+    """An orthonormal basis ``[n, r]`` of ``M^½ kernel``: the kernel in the scaled problem's space."""
+    K = np.asarray(kernel, dtype=np.float64)
+    if K.ndim != 2 or K.shape[0] != M.shape[0] or not 1 <= K.shape[1] < k:
+        raise ValueError(f"kernel must be [{M.shape[0]}, r] with 1 <= r < k = {k}, got {list(K.shape)}")
+    U, s, _ = np.linalg.svd(np.sqrt(M)[:, None] * K, full_matrices=False)
+    if s[-1] <= 1e-10 * s[0]:
+        raise ValueError("kernel: its columns are linearly dependent")
+    return U
+
+
+def _deflate(op: Callable[[np.ndarray], np.ndarray], U: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``x ↦ P op(P x)`` with ``P = I − U Uᵀ``: ``op`` on the orthogonal complement of ``U``."""
+    def project(x: np.ndarray) -> np.ndarray:
+        return x - U @ (U.T @ x)
+
+    return lambda x: project(op(project(x)))
+
+
+def _kernel_pairs(W: sp.spmatrix, M: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's Rayleigh–Ritz pairs ``(evals [r], evecs [n, r])`` (eigenvalues zero to rounding)."""
+    K = U / np.sqrt(M)[:, None]
+    mu, R = np.linalg.eigh(K.T @ (W @ K))
+    return mu, K @ R
+
+
+def _lowest(W: sp.spmatrix, M: np.ndarray, k: int, sigma: float, tol: float, lanczos: bool = True,
+            kernel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest eigenpairs of ``W φ = λ M φ`` (lumped ``M`` ``[n]``), ascending.
 
     Lanczos on ``M^-½ (W + σM)⁻¹ M^-½``, whose largest eigenvalues are ``1 / (λ + σ)``:
     :func:`_lanczos` first (unless ``lanczos=False``), ARPACK on the same factorisation where that
-    does not converge or the mesh looks symmetric (see :func:`_has_repeated`).
+    does not converge or the mesh looks symmetric (see :func:`_has_repeated`). ``kernel``: the
+    scaled kernel ``U`` (:func:`_scaled_kernel`), whose pairs come first and which the iteration
+    leaves out.
     """
     n = W.shape[0]
     op, negative = _scaled_inverse(W + sigma * sp.diags(M), M)
     if negative:
         raise ValueError(f"W + {sigma:.3g} M has {negative} negative eigenvalues: W is not positive semi-definite (a negative potential?)")
-    v0 = _start(n)
-    found = _lanczos(op, n, (0, k), tol, v0) if lanczos else None
+    v0, r = _start(n), 0
+    if kernel is not None:
+        op, r = _deflate(op, kernel), kernel.shape[1]
+        v0 = v0 - kernel @ (kernel.T @ v0)
+    found = _lanczos(op, n, (0, k - r), tol, v0) if lanczos else None
     if found is None or _has_repeated(1.0 / found[0] - sigma):
         nu, psi = spla.eigsh(
-            spla.LinearOperator((n, n), matvec=op, dtype=np.float64), k, which="LA", ncv=min(n, 2 * k + 20), tol=tol, v0=v0
+            spla.LinearOperator((n, n), matvec=op, dtype=np.float64), k - r, which="LA", ncv=min(n, 2 * (k - r) + 20),
+            tol=tol, v0=v0
         )
     else:
         nu, psi = found
     evals = 1.0 / nu - sigma
     order = np.argsort(evals)
-    return evals[order], psi[:, order] / np.sqrt(M)[:, None]
+    evals, evecs = evals[order], psi[:, order] / np.sqrt(M)[:, None]
+    if kernel is None:
+        return evals, evecs
+    zero = _kernel_pairs(W, M, kernel)
+    return np.concatenate([zero[0], evals]), np.concatenate([zero[1], evecs], axis=1)
 
 
 def _start(n: int) -> np.ndarray:
@@ -237,18 +285,20 @@ def _slice_plan(k: int, area: float) -> tuple[int, int, float]:
     return k_low, i_low, 4.0 * np.pi * 0.5 * (i_low + k) / area
 
 
-def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float,
+                kernel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(evals, evecs)`` from two slices solved at once, or from one slice if they cannot be joined."""
     k_low, i_low, tau = _slice_plan(k, float(M.sum()))
-    if k_low + k - i_low + 4 * _guard(k) >= W.shape[0]:
-        return _lowest(W, M, k, sigma, tol)
+    r = 0 if kernel is None else kernel.shape[1]
+    if k_low + k - i_low + 4 * _guard(k) >= W.shape[0] or k_low <= r:
+        return _lowest(W, M, k, sigma, tol, kernel=kernel)
     # The upper slice's vectors come back through memory shared with the child (an anonymous
     # mmap is shared across fork), not pickled through the pipe: 10 MB at 20k vertices.
     n, cap = W.shape[0], k - i_low + 2 * _guard(k - i_low)
     shared = np.frombuffer(mmap.mmap(-1, 8 * n * cap), dtype=np.float64).reshape(cap, n)
     # Each process gets one BLAS thread: two processes on two cores, no oversubscription.
-    with single_threaded_blas(), forked(_upper_slice_into, shared, W, M, k, i_low, tau, tol) as upper:
-        evals, evecs = _lowest(W, M, k_low + _guard(k_low), sigma, tol)
+    with single_threaded_blas(), forked(_upper_slice_into, shared, W, M, k, i_low, tau, tol, kernel) as upper:
+        evals, evecs = _lowest(W, M, k_low + _guard(k_low), sigma, tol, kernel=kernel)
         high = upper()
     if isinstance(high, tuple):
         if high[1] is None:
@@ -258,7 +308,7 @@ def _two_slices(W: sp.spmatrix, M: np.ndarray, k: int, tol: float, sigma: float)
             return joined
     # One slice instead. Repeated eigenvalues in the lower slice mean a symmetric mesh, where
     # Lanczos would only be redone by ARPACK: straight to ARPACK then.
-    return _lowest(W, M, k, sigma, tol, lanczos=not _has_repeated(evals))
+    return _lowest(W, M, k, sigma, tol, lanczos=not _has_repeated(evals[r:]), kernel=kernel)
 
 
 def _upper_slice_into(out: np.ndarray, *args):
@@ -271,7 +321,8 @@ def _upper_slice_into(out: np.ndarray, *args):
     return high[0], None, high[2]
 
 
-def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, tol: float):
+def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, tol: float,
+                 kernel: np.ndarray | None = None):
     """The eigenpairs of index ``i_low`` to ``k − 1`` (0-based, ascending) from Lanczos at the
     shift ``tau``: ``(evals, evecs, first)`` with ``evals[i]`` of index ``first + i``, or ``None``.
 
@@ -280,7 +331,8 @@ def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, 
     are wanted on each side, wherever Weyl's law put ``tau``, and gives every pair its index. Each
     side's outermost :func:`_guard` pairs are computed but not returned. ``None`` where the
     factorisation had to pivot (no count), Lanczos did not converge, the pairs hold repeated
-    eigenvalues (see :func:`_has_repeated`) or are not accurate.
+    eigenvalues (see :func:`_has_repeated`) or are not accurate. ``kernel``: as for :func:`_lowest`;
+    the inertia counts its pairs, so ``None`` where the slice would reach down into them.
     """
     op, below = _scaled_inverse(W - tau * sp.diags(M), M)
     if below is None:
@@ -289,7 +341,12 @@ def _upper_slice(W: sp.spmatrix, M: np.ndarray, k: int, i_low: int, tau: float, 
     g_below = g if below > i_low else 0  # none needed below index 0
     n_below = min(below, max(below - i_low, 0) + g_below)
     n_above = max(k - below, 0) + g
-    found = _lanczos(op, W.shape[0], (n_below, n_above), tol, _start(W.shape[0]))
+    v0 = _start(W.shape[0])
+    if kernel is not None:
+        if below - n_below < kernel.shape[1]:
+            return None
+        op, v0 = _deflate(op, kernel), v0 - kernel @ (kernel.T @ v0)
+    found = _lanczos(op, W.shape[0], (n_below, n_above), tol, v0)
     if found is None:
         return None
     evals = tau + 1.0 / found[0]

@@ -239,10 +239,8 @@ class PreparedShape:
             return not gradients and not wks and not elastic
         if gradients and not self.has_gradient_arrays():
             return False
-        if elastic:
-            stored = load_entry(self._elastic_entry(None), self.cache_dir)
-            if stored is None or stored["evals"].shape[0] < elastic:
-                return False
+        if elastic and self.cached_elastic(elastic) is None:
+            return False
         d = cache_dir(self.cache_dir)
         return not wks or (d / f"{self._wks_entry(wks, k, reference)}.npz").exists()
 
@@ -283,28 +281,50 @@ class PreparedShape:
         """``(evals [k], evecs [n, k])`` float64 of the elastic basis
         (:func:`torchfmap.bases.elastic_basis`: normal parts of the shell's softest modes,
         M-orthonormal), cached on disk; a cached larger basis gives its first ``k`` columns."""
-        from .shell import BENDING_WEIGHT, solve_elastic
+        from .shell import solve_elastic
 
         self.check_k(k)
         if self.faces is None:
             raise ValueError(f"the elastic basis needs a mesh; {self.label} is a point cloud")
-        bending = BENDING_WEIGHT if bending is None else float(bending)
+        have = self.cached_elastic(k, bending)
+        if have is None:
+            self.store_elastic(solve_elastic(self.verts, self.faces, self.operators()[1], k, self._bending(bending),
+                                             self.label), bending)
+            have = self.cached_elastic(k, bending)
+        return have  # type: ignore[return-value]
+
+    def cached_elastic(self, k: int, bending: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The first ``k`` columns of the elastic basis (see :meth:`elastic_arrays`) if memory or the
+        cache holds that many, else ``None``; computes nothing."""
         entry = self._elastic_entry(bending)
         have = self._memo.get(entry)
-        if have is None and self.cache:
+        if have is None and self.cache and self.faces is not None:
             stored = load_entry(entry, self.cache_dir)
-            have = None if stored is None else (stored["evals"], stored["evecs"])
+            if stored is not None:
+                have = self._memo[entry] = (stored["evals"], stored["evecs"])
         if have is None or have[0].shape[0] < k:
-            have = solve_elastic(self.verts, self.faces, self.operators()[1], k, bending, self.label)
-            if self.cache:
-                save_entry(entry, {"evals": have[0], "evecs": have[1]}, self.cache_dir)
-        self._memo[entry] = have
+            return None
         return have[0][:k], have[1][:, :k]
 
-    def _elastic_entry(self, bending: float | None) -> str:
+    def store_elastic(self, arrays: tuple[np.ndarray, np.ndarray], bending: float | None = None) -> None:
+        """Keep a solved elastic basis (a background child's): in memory, and in the cache unless a
+        larger one is there."""
+        entry = self._elastic_entry(bending)
+        have = self._memo.get(entry)
+        if have is not None and have[0].shape[0] >= arrays[0].shape[0]:
+            return
+        self._memo[entry] = arrays
+        if self.cache:
+            save_entry(entry, {"evals": arrays[0], "evecs": arrays[1]}, self.cache_dir)
+
+    @staticmethod
+    def _bending(bending: float | None) -> float:
         from .shell import BENDING_WEIGHT
 
-        return f"{self.key}-elastic-b{BENDING_WEIGHT if bending is None else float(bending):.6g}"
+        return BENDING_WEIGHT if bending is None else float(bending)
+
+    def _elastic_entry(self, bending: float | None) -> str:
+        return f"{self.key}-elastic-b{self._bending(bending):.6g}"
 
     # ---------------------------------------------------------------------------- descriptors
     def descriptor_arrays(self, kind: str = "wks", n_descr: int = 100, step: int = 5, k: int = 100) -> np.ndarray:
@@ -536,7 +556,7 @@ def ensure_bases(shapes: Sequence[PreparedShape], k: int) -> None:
 
 @contextlib.contextmanager
 def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | None = None,
-                        gradients: bool = False) -> Iterator[None]:
+                        gradients: bool = False, elastic: int = 0) -> Iterator[None]:
     """Solve the ``k``-pair bases the shapes lack in forked children while the block runs.
 
     The command line imports torch (1.0–1.3 s) inside the block, so the solves cost little wall
@@ -548,10 +568,17 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     ``samples``: each child also draws its shapes' :meth:`PreparedShape.samples` of that size
     (ZoomOut's; 25–30 ms a 5k-vertex shape, off the critical path there). ``gradients``: each child
     also builds its shapes' :meth:`PreparedShape.gradient_arrays` (what a DiffusionNet model reads;
-    60 ms a 5k-vertex mesh), unless the cache holds them.
+    60 ms a 5k-vertex mesh), unless the cache holds them. ``elastic``: each child also solves that
+    many functions of its meshes' elastic basis (a hybrid model's; 1.2–1.7 s a 5k-vertex mesh),
+    unless memory or the cache holds them.
     """
     shapes = [s for s in shapes if 1 <= k < s.n_verts]  # the caller reports sizes that cannot be solved
-    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None}.values())[:2 * _PREFETCH_PER_CHILD]
+
+    def lacks_elastic(s: PreparedShape) -> bool:
+        return bool(elastic) and s.faces is not None and elastic < s.n_verts and s.cached_elastic(elastic) is None
+
+    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None or lacks_elastic(s)}.values())
+    todo = todo[:2 * _PREFETCH_PER_CHILD]
     if not todo or not can_fork():
         yield
         ensure_bases(shapes, k)
@@ -559,34 +586,46 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     with contextlib.ExitStack() as stack:
         stack.enter_context(single_threaded_blas())
         groups = [todo[i::2] for i in range(min(2, len(todo)))]
-        results = [(g, stack.enter_context(forked(_prefetch, g, k, samples, gradients, niceness=10))) for g in groups]
+        results = [(g, stack.enter_context(forked(_prefetch, g, k, samples, gradients,
+                                                  [elastic if lacks_elastic(s) else 0 for s in g], niceness=10)))
+                   for g in groups]
         yield
         for group, result in results:
             got = result()
             if isinstance(got, list):
-                for s, (basis, drawn, grads) in zip(group, got):
-                    s.store_basis(basis)
+                for s, (basis, drawn, grads, elastic_basis) in zip(group, got):
+                    if basis is not None:
+                        s.store_basis(basis)
                     if drawn is not None:
                         s._memo.setdefault(("samples", samples), drawn)
                     if grads is not None:
                         s.store_gradient_arrays(grads)
+                    if elastic_basis is not None:
+                        s.store_elastic(elastic_basis)
     ensure_bases(shapes, k)
 
 
-def _prefetch(shapes: Sequence[PreparedShape], k: int, samples: int | None,
-              gradients: bool) -> list[tuple[Arrays, np.ndarray | None, dict[str, np.ndarray] | None]]:
-    """What a child of :func:`bases_in_background` runs: each shape's basis, then its samples if
-    asked (and if the shape has more vertices than that), then its gradient arrays if asked and not
-    cached (the child's copy of the shape is thrown away, so they are returned, not kept)."""
+def _prefetch(shapes: Sequence[PreparedShape], k: int, samples: int | None, gradients: bool,
+              elastic: Sequence[int]) -> list[tuple[Arrays | None, np.ndarray | None, dict[str, np.ndarray] | None,
+                                                    tuple[np.ndarray, np.ndarray] | None]]:
+    """What a child of :func:`bases_in_background` runs: each shape's basis unless it is held, then
+    its samples if asked (and if the shape has more vertices than that), then its gradient arrays if
+    asked and not cached, then ``elastic[i]`` functions of its elastic basis if that is non-zero
+    (the child's copy of the shape is thrown away, so they are returned, not kept)."""
     from .gradients import gradient_arrays
+    from .shell import solve_elastic
 
     def grads(s: PreparedShape) -> dict[str, np.ndarray] | None:
         if not gradients or s.has_gradient_arrays():
             return None
         return gradient_arrays(s.verts, s.faces, k_neighbors=_K_NEIGHBORS)
 
-    return [(_solve(s, k, "lumped", None, 1), s.samples(samples) if samples is not None and samples < s.n_verts else None,
-             grads(s)) for s in shapes]
+    def shell(s: PreparedShape, k_e: int) -> tuple[np.ndarray, np.ndarray] | None:
+        return solve_elastic(s.verts, s.faces, s.operators()[1], k_e, s._bending(None), s.label) if k_e else None
+
+    return [(None if s.cached_basis(k) is not None else _solve(s, k, "lumped", None, 1),
+             s.samples(samples) if samples is not None and samples < s.n_verts else None, grads(s), shell(s, k_e))
+            for s, k_e in zip(shapes, elastic)]
 
 
 # ------------------------------------------------------------------ functions on unprepared shapes

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from .eigensolver import eigsh_smallest, fix_signs
 from .gradients import vertex_normals
 
-__all__ = ["BENDING_WEIGHT", "shell_hessian", "solve_elastic"]
+__all__ = ["BENDING_WEIGHT", "rigid_motions", "shell_hessian", "solve_elastic"]
 
 #: Bending weight relative to the membrane on a unit-area shape (the elastic basis paper's default).
 BENDING_WEIGHT = 1e-4
@@ -94,6 +94,15 @@ def _assemble(blocks: np.ndarray, verts: np.ndarray, n: int) -> sp.csr_matrix:
     return sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * n, 3 * n))
 
 
+def rigid_motions(verts: np.ndarray) -> np.ndarray:
+    """``[3n, 6]``: the infinitesimal rigid motions as vertex-major displacement fields (three
+    translations, then the rotations about the axes through the origin); the kernel of
+    :func:`shell_hessian`."""
+    V = np.asarray(verts, dtype=np.float64)
+    translations = [np.tile(np.eye(3)[c], len(V)) for c in range(3)]
+    return np.stack(translations + [np.cross(np.eye(3)[c], V).ravel() for c in range(3)], axis=1)
+
+
 def shell_hessian(verts: np.ndarray, faces: np.ndarray, bending: float = BENDING_WEIGHT) -> sp.csr_matrix:
     """``[3n, 3n]`` Hessian of the discrete shell energy at rest (dofs vertex-major: ``3 i + c``).
 
@@ -121,7 +130,8 @@ def solve_elastic(verts: np.ndarray, faces: np.ndarray, mass: np.ndarray, k: int
     """``(evals [k], evecs [n, k])``: the elastic basis of a mesh.
 
     Solves ``H v = λ (M ⊗ I₃) v`` (:func:`shell_hessian`, ``mass`` ``[n]`` the lumped mass) for the
-    softest modes, drops the six rigid ones and keeps each mode's normal part, made
+    softest modes, with the six rigid ones given as its kernel (:func:`rigid_motions`), drops
+    those and keeps each mode's normal part, made
     M-orthogonal to the columns before it (Gram–Schmidt in the mode order, so the basis grows
     through the softest modes first, as ZoomOut expects). A mode whose normal part the softer ones
     already span (an in-plane stretch) is skipped. ``evals``: the kept modes' eigenvalues (units
@@ -134,7 +144,7 @@ def solve_elastic(verts: np.ndarray, faces: np.ndarray, mass: np.ndarray, k: int
     n = verts.shape[0]
     for extra in (max(8, k // 4), max(32, k)):
         want = min(k + RIGID_MODES + extra, 3 * n - 1)
-        evals, modes = eigsh_smallest(H, np.repeat(mass, 3), want)
+        evals, modes = eigsh_smallest(H, np.repeat(mass, 3), want, kernel=rigid_motions(verts))
         normal_parts = np.einsum("nc,ncj->nj", normals, modes[:, RIGID_MODES:].reshape(n, 3, -1))
         Q, kept = _ordered_orthonormal(normal_parts, mass, k)
         if Q is not None:
