@@ -12,7 +12,8 @@ as face-less point clouds (the FAUST_r vertices; the model was trained on meshes
 ``decimated_pointcloud``: the same pairs as the vertices of their meshes decimated to half the faces
 (``torchfmap.data.remesh_with_correspondence(shape, corr, "decimate")``: unevenly spread points,
 denser where the surface curves, as scanners' are), ground truth moved to the nearest
-vertex, errors on the decimated target mesh; ``synthetic``: consecutive pairs of 12 generated bodies
+vertex, errors on the decimated target mesh; ``decimated``: those decimated meshes with their faces
+(what the uneven clouds' error compares with: the same points, read as a mesh); ``synthetic``: consecutive pairs of 12 generated bodies
 (``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
 ``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps, refine=--refine)`` (by
 default ZoomOut to 200 both ways; ``--refine features``: the network's map refined with its
@@ -63,17 +64,17 @@ def cases(sets: list[str], data, every: int, limit: int, pc_heat: bool = False, 
             decimated[name] = remesh_with_correspondence(shape, corr, "decimate")
         return decimated[name]
 
-    for kind in [s for s in sets if s in ("faust", "pointcloud", "decimated_pointcloud")]:
+    for kind in [s for s in sets if s in ("faust", "pointcloud", "decimated", "decimated_pointcloud")]:
         if data is None:
             print(f"no FAUST_r at {FAUST_R}: set {kind} skipped", file=sys.stderr)
             continue
         for a, b in faust:
             sa, sb = (tfm.load_shape(data / "off" / f"{n}.off") for n in (a, b))
             ca, cb = (read_vts(data / "corres" / f"{n}.vts", s.n_verts) for n, s in ((a, sa), (b, sb)))
-            if kind == "decimated_pointcloud":  # errors are then measured on the decimated target
+            if kind.startswith("decimated"):  # errors are then measured on the decimated target
                 (sa, ca), (sb, cb) = decimate(a, sa, ca), decimate(b, sb, cb)
             mesh_b = sb
-            if kind != "faust":
+            if kind.endswith("pointcloud"):
                 sa, sb = tfm.Shape(sa.verts, None, name=f"{a}_pc"), tfm.Shape(sb.verts, None, name=f"{b}_pc")
             yield kind, f"{a}->{b}", sa, sb, ca, cb, sb if pc_heat else mesh_b
     if "synthetic" in sets:

@@ -176,10 +176,10 @@ def test_adaptation_on_a_point_cloud_pair_keeps_the_repaired_map(faust_dir: Path
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
 def test_point_cloud_model_matches_the_pair_the_mesh_model_fails(faust_dir: Path):
     """094 -> 097 as face-less point clouds: the mesh-trained model's map is 19.1 (measured, exact,
-    on the meshes) with or without trilateration; the model trained on point clouds 2.65 (the one
-    before its distillation from the mesh model: 2.92), from its own map refined with its features,
-    which is not trilaterated (its checkpoint says it was trained on point clouds). Two point clouds
-    with the mesh-trained model are pointed to it."""
+    on the meshes) with or without trilateration; the model trained on point clouds 2.57 (2.65 before
+    its distillation from the hybrid model, 2.92 before the first one, from faust_r), from its own
+    map refined with its features, which is not trilaterated (its checkpoint says it was trained on
+    point clouds). Two point clouds with the mesh-trained model are pointed to it."""
     import warnings
 
     err, res = _point_cloud_error(faust_dir, "pretrained_pointcloud", ("tr_reg_094", "tr_reg_097"))
@@ -268,8 +268,9 @@ def test_pretrained_partial_cut_the_distortion_alone_gets_wrong(faust_dir: Path,
 @pytest.mark.skipif(not (PRETRAINED_DIR / "faust_r_pointcloud.ckpt").exists(), reason="no shipped point-cloud model")
 def test_point_cloud_model_reads_unevenly_spread_points(faust_dir: Path):
     """082 -> 080 as the vertices of their decimated meshes (half the faces, points denser where the
-    surface curves), face-less: 1.84 (exact, on the decimated target mesh, ground truth by nearest
-    vertex), where the point-cloud model trained on evenly spread clouds only gave 20.4 (measured)."""
+    surface curves), face-less: 1.81 (exact, on the decimated target mesh, ground truth by nearest
+    vertex; 1.84 before the distillation from the hybrid model), where the point-cloud model trained
+    on evenly spread clouds only gave 20.4 (measured)."""
     from torchfmap.data import remesh_with_correspondence
 
     meshes, gts = zip(*(remesh_with_correspondence(tfm.load_shape(faust_dir / "off" / f"{name}.off"),

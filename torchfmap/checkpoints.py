@@ -33,7 +33,7 @@ PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 #: Laplacian (configs/faust_r_points_n15.yaml, then configs/faust_r_points_n10.yaml), then on those
 #: clouds and the vertices of the decimated meshes as clouds (configs/faust_r_points_dec.yaml), then
 #: distilled from "faust_r" reading the same shapes' meshes (configs/faust_r_points_teacher.yaml),
-#: for point clouds.
+#: then from the hybrid "pretrained" (configs/faust_r_points_hybrid_teacher.yaml), for point clouds.
 PRETRAINED = {"pretrained": "faust_r_hybrid.ckpt", "faust_r_hybrid": "faust_r_hybrid.ckpt", "faust_r": "faust_r.ckpt",
               "faust_r_xyz": "faust_r_xyz.ckpt", "pretrained_partial": "faust_r_partial.ckpt",
               "pretrained_pointcloud": "faust_r_pointcloud.ckpt"}
