@@ -13,8 +13,9 @@ as face-less point clouds (the FAUST_r vertices; the model was trained on meshes
 (``torchfmap.data.remesh_with_correspondence(shape, corr, "decimate")``: unevenly spread points,
 denser where the surface curves, as scanners' are), ground truth moved to the nearest
 vertex, errors on the decimated target mesh; ``decimated``: those decimated meshes with their faces
-(what the uneven clouds' error compares with: the same points, read as a mesh); ``synthetic``: consecutive pairs of 12 generated bodies
-(``torchfmap.data.shape_family(12, seed=3)``, identity ground truth). Each pair is matched by
+(what the uneven clouds' error compares with: the same points, read as a mesh); ``synthetic``:
+consecutive pairs of 12 generated bodies (``torchfmap.data.shape_family(12, seed=3)``, identity
+ground truth). Each pair is matched by
 ``torchfmap.match(source, target, model=..., finetune_steps=0 | --steps, refine=--refine)`` (by
 default ZoomOut to 200 both ways; ``--refine features``: the network's map refined with its
 features); errors are exact geodesic errors on the target ×100 (for a point cloud, on the mesh its

@@ -1,7 +1,8 @@
 # The point-cloud model before its last stage (faust_r_points_hybrid_teacher.yaml, which gives the
 # shipped pretrained_pointcloud): the model of faust_r_points_dec.yaml (run that chain first; its
-# last checkpoint is this run's start) fine-tuned for 2000 steps with a teacher. The mesh model (faust_r) reads each training shape's mesh (for a decimated cloud, the
-# decimated mesh), and the refinement term (weight 10) pulls the point-cloud model's maps towards
+# last checkpoint is this run's start) fine-tuned for 2000 steps with a teacher. The mesh model
+# (faust_r) reads each training shape's mesh (for a decimated cloud, the decimated mesh), and the
+# refinement term (weight 10) pulls the point-cloud model's maps towards
 # those maps refined with the teacher's features of the same points (data.teacher,
 # model.refine_with: teacher). No ground truth: the teacher is the unsupervised mesh model.
 # refine_weight 3 was chosen on training pairs, where the teacher-refined maps measured 2.02
