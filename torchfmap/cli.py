@@ -511,17 +511,18 @@ def _zoomout_samples(args: argparse.Namespace) -> int | None:
 def _matcher(args: argparse.Namespace, shapes: Sequence, frozen: Any = None) -> Any:
     """``torchfmap.match`` with this command's options, imported while the bases (and ZoomOut's
     samples, a model's gradient operators, a hybrid model's elastic bases) of ``shapes`` are
-    computed in forked processes. The
-    classical path never imports torch, nor a model frozen into numpy (:mod:`torchfmap.frozen`;
-    ``frozen``: the one the caller read by :func:`_read_frozen`, else it is read here); a model
-    whose options need torch imports it there (torch takes about as long to load as two bases to
-    solve)."""
+    computed in forked processes. The classical path never imports torch, nor a model frozen into
+    numpy (:mod:`torchfmap.frozen`; ``frozen``: the one the caller read by :func:`_read_frozen`,
+    else it is read here); a model whose options need torch imports it there (torch takes about as
+    long to load as two bases to solve)."""
     from .prepared import bases_in_background
 
     k = _basis_size(args)
     kwargs = _match_kwargs(args)
-    # a hybrid model's elastic bases (partial matching does not read them)
-    elastic = 0 if frozen is None or kwargs.get("partial") else int(frozen.config.get("k_elastic") or 0)
+    # a hybrid model's elastic bases: read only between two meshes, and not by partial matching
+    meshes = all(s.faces is not None for s in shapes)
+    hybrid = frozen is not None and meshes and not kwargs.get("partial")
+    elastic = int(frozen.config.get("k_elastic") or 0) if hybrid else 0
     with bases_in_background(shapes, k, _zoomout_samples(args), gradients=args.model is not None, elastic=elastic):
         from .matching import match, model_needs_torch
 

@@ -569,7 +569,7 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     (ZoomOut's; 25–30 ms a 5k-vertex shape, off the critical path there). ``gradients``: each child
     also builds its shapes' :meth:`PreparedShape.gradient_arrays` (what a DiffusionNet model reads;
     60 ms a 5k-vertex mesh), unless the cache holds them. ``elastic``: each child also solves that
-    many functions of its meshes' elastic basis (a hybrid model's; 1.2–1.7 s a 5k-vertex mesh),
+    many functions of its meshes' elastic basis (a hybrid model's; about 1.5 s a 5k-vertex mesh),
     unless memory or the cache holds them.
     """
     shapes = [s for s in shapes if 1 <= k < s.n_verts]  # the caller reports sizes that cannot be solved
