@@ -12,9 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tqdm
 import trimesh
 
 from torchfmap import Shape
+
+# tqdm's monitor thread, started by the first progress bar and never stopped, would make every
+# later test of the forked-children paths skip: they refuse to fork while another thread runs.
+tqdm.tqdm.monitor_interval = 0
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 FAUST_DIR = REPO_ROOT.parent / "shared" / "data" / "FAUST_r"
