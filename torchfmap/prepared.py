@@ -574,10 +574,10 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     """
     shapes = [s for s in shapes if 1 <= k < s.n_verts]  # the caller reports sizes that cannot be solved
 
-    def lacks_elastic(s: PreparedShape) -> bool:
-        return bool(elastic) and s.faces is not None and elastic < s.n_verts and s.cached_elastic(elastic) is None
-
-    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None or lacks_elastic(s)}.values())
+    # elastic functions each mesh still lacks (0: none wanted, a point cloud, or held already)
+    shells = {id(s): elastic if elastic and s.faces is not None and elastic < s.n_verts
+              and s.cached_elastic(elastic) is None else 0 for s in shapes}
+    todo = list({id(s): s for s in shapes if s.cached_basis(k) is None or shells[id(s)]}.values())
     todo = todo[:2 * _PREFETCH_PER_CHILD]
     if not todo or not can_fork():
         yield
@@ -586,9 +586,8 @@ def bases_in_background(shapes: Sequence[PreparedShape], k: int, samples: int | 
     with contextlib.ExitStack() as stack:
         stack.enter_context(single_threaded_blas())
         groups = [todo[i::2] for i in range(min(2, len(todo)))]
-        results = [(g, stack.enter_context(forked(_prefetch, g, k, samples, gradients,
-                                                  [elastic if lacks_elastic(s) else 0 for s in g], niceness=10)))
-                   for g in groups]
+        results = [(g, stack.enter_context(forked(_prefetch, g, k, samples, gradients, [shells[id(s)] for s in g],
+                                                  niceness=10))) for g in groups]
         yield
         for group, result in results:
             got = result()
